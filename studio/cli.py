@@ -1,0 +1,86 @@
+"""Command-line interface: ``studio <command> ...``.
+
+Each command lives in ``studio/commands/<name>.py`` and provides ``add_parser(subparsers)`` (which
+registers the command and sets ``func`` to a ``run(args) -> int``).  Commands are thin: load the
+problem, call one flow function, write the result.  User mistakes raise
+:class:`studio.errors.StudioError`, printed here as one line with exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import pkgutil
+import sys
+
+from studio import __version__
+from studio.errors import StudioError
+
+#: order in which commands are listed in ``studio --help`` (the design flow); others follow
+ORDER = ["run", "simulate", "datagen", "identify", "tune", "compare", "codegen", "bench"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="studio",
+        description="piezo-studio: identify, tune, compare and export hysteresis compensators "
+                    "for piezoelectric nanopositioners.",
+    )
+    parser.add_argument("--version", action="version", version=f"piezo-studio {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    import studio.commands as pkg
+
+    names = [m.name for m in pkgutil.iter_modules(pkg.__path__) if not m.name.startswith("_")]
+    names.sort(key=lambda n: (ORDER.index(n) if n in ORDER else len(ORDER), n))
+    for name in names:
+        mod = importlib.import_module(f"studio.commands.{name}")
+        if hasattr(mod, "add_parser"):
+            mod.add_parser(sub)
+    return parser
+
+
+def emit_json(obj) -> None:
+    """Print one JSON object on stdout (NaN/inf written as null)."""
+    print(json.dumps(_finite(obj), indent=None, sort_keys=False))
+
+
+def _finite(obj):
+    import math
+
+    import numpy as np
+
+    if isinstance(obj, dict):
+        return {str(k): _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _finite(obj.tolist())
+    if isinstance(obj, (np.floating, float)):
+        v = float(obj)
+        return v if math.isfinite(v) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    return obj
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except StudioError as err:
+        print(f"studio {args.command}: error: {err}", file=sys.stderr)
+        return err.exit_code
+    except KeyboardInterrupt:
+        print(f"studio {args.command}: interrupted; nothing was written", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

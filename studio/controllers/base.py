@@ -1,0 +1,151 @@
+"""The controller interface shared by simulation, tuning and C export.
+
+Every controller is a discrete-time system built once as a named :class:`casadi.Function`
+
+    ``step(state, r, y, p) -> (u, state_next)``
+
+with inputs named ``["state", "r", "y", "p"]`` and outputs ``["u", "state_next"]``:
+
+- ``state``: the controller's internal state vector (length :attr:`Controller.n_state`);
+- ``r``: the reference position in m.  A controller with ``preview_samples = P > 0`` receives
+  ``r = r(t_{k+P})``, the reference P samples ahead (the trajectory is known in advance), and keeps
+  the samples it needs in its own state; with ``P = 0`` it receives ``r(t_k)``;
+- ``y``: the measured position in m at sample k (after the sensor chain);
+- ``p``: the controller parameters (length ``len(param_names)``), a flat vector so tuning can
+  differentiate with respect to it;
+- ``u``: the commanded voltage at the actuator in V for the interval ``[t_k, t_k + Ts)``;
+  the controller saturates it to ``[u_min_V, u_max_V]`` itself (anti-windup lives inside).
+
+The simulation (:mod:`studio.simulate`) and the C generator (:mod:`studio.codegen`) use only
+:meth:`Controller.function`, :meth:`Controller.init` and :meth:`Controller.param_vector`, so what is
+simulated and tuned is exactly what is exported.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+
+@dataclass(frozen=True)
+class ControlContext:
+    """What every controller may know about its loop.
+
+    Attributes
+    ----------
+    Ts_s : float
+        Control period in s.
+    u_min_V, u_max_V : float
+        Voltage limits at the actuator in V (amplifier output clip).
+    plant_params : dict
+        The nominal model parameters (SI units; keys as in :mod:`studio.models.plant`), used by
+        model-based controllers (feedforward, IMC).
+    hysteresis : object or None
+        The nominal hysteresis model (:class:`studio.models.hysteresis.Hysteresis`) or None.
+    delay_samples : int
+        Computation delay of the loop in samples (known to the designer).
+    """
+
+    Ts_s: float
+    u_min_V: float
+    u_max_V: float
+    plant_params: dict = field(default_factory=dict)
+    hysteresis: object = None
+    delay_samples: int = 0
+
+
+class Controller(abc.ABC):
+    """Abstract discrete-time controller.
+
+    Subclasses set :attr:`name`, build their CasADi function in :meth:`_build` and list their
+    tunable parameters.  ``__init__`` stores arguments only.
+    """
+
+    name: str = "controller"
+    #: Reference samples of preview the step function needs (see module docstring).
+    preview_samples: int = 0
+
+    def __init__(self, context: ControlContext, params: dict | None = None):
+        self.context = context
+        self.params = dict(self.default_params())
+        if params:
+            unknown = set(params) - set(self.params)
+            if unknown:
+                from studio.errors import DesignError
+
+                raise DesignError(
+                    f"unknown parameter(s) {sorted(unknown)} for controller '{self.name}'; "
+                    f"known: {list(self.params)}"
+                )
+            self.params.update({k: float(v) for k, v in params.items()})
+        self._fun = None
+
+    # -- what subclasses provide -------------------------------------------------------------
+    @abc.abstractmethod
+    def default_params(self) -> dict:
+        """Default parameter values (name -> float, SI units in the names)."""
+
+    @property
+    @abc.abstractmethod
+    def n_state(self) -> int:
+        """Length of the controller state vector."""
+
+    @abc.abstractmethod
+    def _build(self, state: ca.SX, r: ca.SX, y: ca.SX, p: ca.SX) -> tuple[ca.SX, ca.SX]:
+        """Return ``(u, state_next)`` as SX expressions of the symbolic inputs."""
+
+    def init(self) -> np.ndarray:
+        """Initial controller state (plant at rest at x = 0, reference at its first value)."""
+        return np.zeros(self.n_state)
+
+    def tunable(self) -> dict:
+        """Tunable parameters with bounds: name -> (lower, upper).  Default: none."""
+        return {}
+
+    # -- shared machinery --------------------------------------------------------------------
+    @property
+    def param_names(self) -> list[str]:
+        return list(self.params)
+
+    def param_vector(self, params: dict | None = None) -> np.ndarray:
+        """Parameters as the flat vector ``p`` (optionally overriding some values)."""
+        merged = dict(self.params)
+        if params:
+            merged.update(params)
+        return np.array([float(merged[k]) for k in self.param_names])
+
+    def function(self) -> ca.Function:
+        """The named CasADi step function ``step(state, r, y, p) -> (u, state_next)``."""
+        if self._fun is None:
+            n = max(self.n_state, 0)
+            state = ca.SX.sym("state", n)
+            r = ca.SX.sym("r")
+            y = ca.SX.sym("y")
+            p = ca.SX.sym("p", len(self.param_names))
+            u, state_next = self._build(state, r, y, p)
+            self._fun = ca.Function(
+                f"{self.name.replace('-', '_')}_step",
+                [state, r, y, p],
+                [u, state_next],
+                ["state", "r", "y", "p"],
+                ["u", "state_next"],
+            )
+        return self._fun
+
+    def p(self, p: ca.SX, name: str) -> ca.SX:
+        """The symbolic entry of ``p`` for parameter ``name`` (for use inside :meth:`_build`)."""
+        return p[self.param_names.index(name)]
+
+    def step(self, state, r: float, y: float, p=None):
+        """Evaluate one step numerically: returns ``(u_V, state_next)``."""
+        p = self.param_vector() if p is None else p
+        u, s = self.function()(state, r, y, p)
+        return float(u), np.array(s).ravel()
+
+
+def saturate(u, u_min, u_max):
+    """Clip ``u`` to ``[u_min, u_max]`` (CasADi or numpy)."""
+    return ca.fmin(ca.fmax(u, u_min), u_max)

@@ -1,0 +1,412 @@
+"""Problem files: declarative TOML describing a stage, its I/O chain, a reference and a study.
+
+A problem file has the sections ``[plant]``, ``[hysteresis]``, ``[reference]``, ``[control]``,
+``[actuator]``, ``[sensor]``, ``[variation]`` and optionally ``[simulation]`` and
+``[identification]`` (see README.md for every key).  :func:`load_problem` validates everything and
+raises :class:`studio.errors.ProblemError` with one line naming the file and the key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import itertools
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from studio.errors import ProblemError
+from studio.models.hysteresis import MODELS, DahlNthOrder, dahl_param_names, make_hysteresis
+from studio.models.plant import PLANT_PARAM_NAMES, LinearParams, Plant
+
+# problem-file key -> parameter-vector name of the plant
+PLANT_KEYS = {
+    "mass_kg": "M_kg",
+    "damping_Ns_per_m": "D_Ns_per_m",
+    "stiffness_N_per_m": "K_N_per_m",
+    "gain_N_per_V": "T_N_per_V",
+}
+
+
+@dataclass(frozen=True)
+class ReferenceSpec:
+    """Reference trajectory: ``signal`` name for :func:`studio.signals.make_signal` and its options."""
+
+    signal: str = "rectified_sine"
+    duration_s: float = 10.0
+    options: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class ActuatorSpec:
+    """DAC -> amplifier -> actuator chain.
+
+    ``u_actuator = clip(gain * quantise(clip(u_cmd / gain, dac_min_V, dac_max_V)), u_min_V, u_max_V)``.
+    ``ideal = true`` skips the DAC (no quantisation, no DAC clip) but keeps the voltage limits.
+    """
+
+    ideal: bool = False
+    dac_bits: int = 16
+    dac_min_V: float = -10.0
+    dac_max_V: float = 10.0
+    amplifier_gain: float = 10.0
+    u_min_V: float = -20.0
+    u_max_V: float = 100.0
+
+    @property
+    def dac_lsb_V(self) -> float:
+        return (self.dac_max_V - self.dac_min_V) / 2 ** self.dac_bits
+
+
+@dataclass(frozen=True)
+class SensorSpec:
+    """Position sensor: noise, ADC quantisation over ``[range_min_m, range_max_m]``, delay.
+
+    ``delay_samples`` is the computation delay of the loop: the voltage computed from the
+    measurement at sample k is applied from sample k + delay_samples on.
+    """
+
+    ideal: bool = False
+    range_min_m: float = -100e-6
+    range_max_m: float = 100e-6
+    adc_bits: int = 16
+    noise_rms_m: float = 1e-9
+    delay_samples: int = 1
+
+    @property
+    def adc_lsb_m(self) -> float:
+        return (self.range_max_m - self.range_min_m) / 2 ** self.adc_bits
+
+
+@dataclass(frozen=True)
+class VariationSpec:
+    """Parameter-variation set for robust tuning.
+
+    ``design``: ``corners`` (all 2^n sign combinations of +-relative), ``grid`` (``grid_points``
+    per parameter), ``montecarlo`` (``n_samples`` uniform draws within +-relative, seeded).  The
+    nominal case is always scenario 0.
+    """
+
+    parameters: tuple = ("mass_kg", "damping_Ns_per_m", "stiffness_N_per_m")
+    relative: float = 0.02
+    design: str = "corners"
+    grid_points: int = 3
+    n_samples: int = 16
+
+
+@dataclass(frozen=True)
+class SimulationSpec:
+    """Integrator options: RK4 ``substeps`` per control period (0: chosen from the fast pole) and
+    the sign used by the hysteresis model (``exact``, or ``smooth`` with ``sign_eps_m_per_s``)."""
+
+    substeps: int = 0
+    sign: str = "exact"
+    sign_eps_m_per_s: float = 1e-6
+
+
+@dataclass(frozen=True)
+class IdentificationSpec:
+    """Identification study: the record (path relative to the problem file, or generated with
+    ``excitation`` for ``duration_s``), and the parameters to fit."""
+
+    record: str = ""
+    excitation: str = "multisine"
+    duration_s: float = 2.0
+    fit: tuple = ("mass_kg", "damping_Ns_per_m", "stiffness_N_per_m", "gain_N_per_V")
+    options: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Problem:
+    """A validated problem (all values SI)."""
+
+    name: str
+    path: str
+    sha256: str
+    seed: int
+    description: str
+    linear: LinearParams
+    hysteresis_model: str
+    hysteresis_params: dict
+    reference: ReferenceSpec
+    Ts_s: float
+    actuator: ActuatorSpec
+    sensor: SensorSpec
+    variation: VariationSpec
+    simulation: SimulationSpec
+    identification: IdentificationSpec
+
+    # -- derived objects ------------------------------------------------------------------
+    def hysteresis(self):
+        return make_hysteresis(self.hysteresis_model, self.hysteresis_params)
+
+    def plant(self, smooth: bool | None = None) -> Plant:
+        """The stage model; ``smooth`` overrides the problem's sign choice."""
+        use_smooth = self.simulation.sign == "smooth" if smooth is None else smooth
+        eps = self.simulation.sign_eps_m_per_s if use_smooth else None
+        return Plant(self.linear, self.hysteresis(), sign_eps=eps)
+
+    def plant_params(self) -> dict:
+        d = self.linear.as_dict()
+        d.update(self.hysteresis_params)
+        return d
+
+    def time_s(self) -> np.ndarray:
+        n = int(round(self.reference.duration_s / self.Ts_s))
+        return np.arange(n + 1) * self.Ts_s
+
+    def reference_m(self, t_s: np.ndarray | None = None) -> np.ndarray:
+        from studio.signals import make_signal
+
+        t = self.time_s() if t_s is None else t_s
+        return make_signal(self.reference.signal, t, **self.reference.options)
+
+    def scenarios(self) -> list[dict]:
+        """Plant-parameter overrides per scenario; scenario 0 is nominal (an empty dict)."""
+        v = self.variation
+        names = [PLANT_KEYS.get(k, k) for k in v.parameters]
+        nominal = self.plant_params()
+        out = [{}]
+        if not names or v.relative == 0:
+            return out
+        if v.design == "corners":
+            combos = itertools.product([-1.0, 1.0], repeat=len(names))
+        elif v.design == "grid":
+            levels = np.linspace(-1.0, 1.0, v.grid_points)
+            combos = (c for c in itertools.product(levels, repeat=len(names)) if any(c))
+        else:
+            rng = np.random.default_rng(self.seed)
+            combos = rng.uniform(-1.0, 1.0, size=(v.n_samples, len(names)))
+        for c in combos:
+            out.append({n: nominal[n] * (1.0 + v.relative * float(ci)) for n, ci in zip(names, c)})
+        return out
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["linear"] = self.linear.as_dict()
+        return d
+
+
+# -- loading and validation -----------------------------------------------------------------
+
+def _err(path, key, msg):
+    return ProblemError(msg, where=f"{path}: {key}")
+
+
+def _take(section: dict, cls, path: str, prefix: str, free: set[str] = frozenset()):
+    """Build dataclass ``cls`` from ``section``: unknown keys and wrong types are errors."""
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for key, val in section.items():
+        if key not in fields or key in free:
+            if "options" in fields:
+                continue
+            raise _err(path, f"{prefix}.{key}",
+                       f"unknown key; allowed keys are {sorted(k for k in fields if k != 'options')}")
+        f = fields[key]
+        default = f.default if f.default is not dataclasses.MISSING else None
+        kwargs[key] = _coerce(val, default, path, f"{prefix}.{key}")
+    if "options" in fields:
+        kwargs["options"] = {k: v for k, v in section.items() if k not in fields or k in free}
+    return cls(**kwargs)
+
+
+def _coerce(val, default, path, key):
+    if isinstance(default, bool):
+        if not isinstance(val, bool):
+            raise _err(path, key, f"expected true or false, got {val!r}")
+        return val
+    if isinstance(default, int):
+        if isinstance(val, bool) or not isinstance(val, int):
+            raise _err(path, key, f"expected an integer, got {val!r}")
+        return val
+    if isinstance(default, float):
+        if isinstance(val, bool) or not isinstance(val, (int, float)):
+            raise _err(path, key, f"expected a number, got {val!r}")
+        if not math.isfinite(val):
+            raise _err(path, key, f"expected a finite number, got {val!r}")
+        return float(val)
+    if isinstance(default, str):
+        if not isinstance(val, str):
+            raise _err(path, key, f"expected a string, got {val!r}")
+        return val
+    if isinstance(default, tuple):
+        if not isinstance(val, list) or not all(isinstance(v, str) for v in val):
+            raise _err(path, key, f"expected a list of strings, got {val!r}")
+        return tuple(val)
+    return val
+
+
+def _number(section, key, path, prefix, positive=True, allow_zero=False):
+    if key not in section:
+        raise _err(path, f"{prefix}.{key}", "missing key")
+    v = section[key]
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise _err(path, f"{prefix}.{key}", f"expected a finite number, got {v!r}")
+    if positive and (v < 0 or (v == 0 and not allow_zero)):
+        raise _err(path, f"{prefix}.{key}", f"must be {'>= 0' if allow_zero else '> 0'}, got {v!r}")
+    return float(v)
+
+
+def hysteresis_param_names(model: str, section: dict) -> list[str]:
+    """Parameter keys a ``[hysteresis]`` section of this model must hold."""
+    if model == "none":
+        return []
+    if model == "dahln":
+        order = section.get("order")
+        if isinstance(order, bool) or not isinstance(order, int) or order < 1:
+            raise ValueError("order")
+        return dahl_param_names(order)
+    return _FIXED_NAMES[model]
+
+
+_FIXED_NAMES = {"dahl1": ["sigma_N_per_m", "fc_N", "exponent"],
+            "dahl2": dahl_param_names(2),
+            "bouc-wen": ["alpha_d_m_per_V", "beta_per_V", "gamma_per_V", "n_exp"],
+            "bouc-wen-x": ["alpha_N_per_m", "beta", "gamma", "delta", "nu"]}
+
+
+def parse_problem(data: dict, path: str = "<problem>", sha256: str = "") -> Problem:
+    """Validate a parsed TOML document; see :func:`load_problem`."""
+    allowed = {"name", "description", "seed", "plant", "hysteresis", "reference", "control",
+               "actuator", "sensor", "variation", "simulation", "identification"}
+    for key in data:
+        if key not in allowed:
+            raise _err(path, key, f"unknown top-level key; allowed: {sorted(allowed)}")
+    for key in ("plant", "reference", "control"):
+        if key not in data:
+            raise _err(path, key, f"missing section [{key}]")
+        if not isinstance(data[key], dict):
+            raise _err(path, key, f"[{key}] must be a table")
+    name = data.get("name", Path(path).stem)
+    if not isinstance(name, str) or not name or any(c in name for c in "/\\ "):
+        raise _err(path, "name", "expected a non-empty string without spaces or slashes")
+    seed = data.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise _err(path, "seed", f"expected a non-negative integer, got {seed!r}")
+
+    plant = data["plant"]
+    for key in plant:
+        if key not in PLANT_KEYS:
+            raise _err(path, f"plant.{key}", f"unknown key; allowed: {list(PLANT_KEYS)}")
+    lin = LinearParams(**{PLANT_KEYS[k]: _number(plant, k, path, "plant") for k in PLANT_KEYS})
+
+    hyst = data.get("hysteresis", {"model": "none"})
+    model = hyst.get("model", "none")
+    if model not in ["none", *MODELS]:
+        raise _err(path, "hysteresis.model", f"unknown model {model!r}; choose one of {['none', *MODELS]}")
+    try:
+        names = hysteresis_param_names(model, hyst)
+    except ValueError:
+        raise _err(path, "hysteresis.order", "dahln needs an integer order >= 1") from None
+    hparams = {}
+    for key in hyst:
+        if key in ("model", "order"):
+            continue
+        if key not in names:
+            raise _err(path, f"hysteresis.{key}", f"unknown key for model {model!r}; expected {names}")
+    for key in names:
+        hparams[key] = _number(hyst, key, path, "hysteresis", positive=False)
+    if model == "dahl1":
+        if hparams["fc_N"] <= 0 or hparams["exponent"] <= 0:
+            raise _err(path, "hysteresis.fc_N", "fc_N and exponent must be > 0")
+    if model in ("dahl2", "dahln"):
+        n = 2 if model == "dahl2" else hyst["order"]
+        an = hparams[dahl_param_names(n)[n - 1]]
+        if an <= 0 or any(hparams[k] < 0 for k in dahl_param_names(n)[:n]):
+            raise _err(path, f"hysteresis.{dahl_param_names(n)[n - 1]}",
+                       "Dahl coefficients a_k must be >= 0 with a_n > 0 (stable in both directions)")
+
+    ref = data["reference"]
+    if not isinstance(ref.get("signal", "rectified_sine"), str):
+        raise _err(path, "reference.signal", "expected a signal name")
+    reference = ReferenceSpec(signal=ref.get("signal", "rectified_sine"),
+                              duration_s=_number(ref, "duration_s", path, "reference"),
+                              options={k: v for k, v in ref.items() if k not in ("signal", "duration_s")})
+    try:
+        from studio.signals import make_signal
+
+        make_signal(reference.signal, np.linspace(0.0, reference.duration_s, 5), **reference.options)
+    except Exception as exc:  # the signal library reports what is wrong
+        raise _err(path, "reference", f"{exc}") from None
+
+    control = data["control"]
+    for key in control:
+        if key != "period_s":
+            raise _err(path, f"control.{key}", "unknown key; allowed: ['period_s']")
+    Ts = _number(control, "period_s", path, "control")
+    if Ts > reference.duration_s / 10:
+        raise _err(path, "control.period_s", "control period must be at most a tenth of the duration")
+
+    actuator = _take(data.get("actuator", {}), ActuatorSpec, path, "actuator")
+    if actuator.u_min_V >= actuator.u_max_V:
+        raise _err(path, "actuator.u_min_V", "voltage limits reversed: need u_min_V < u_max_V")
+    if actuator.dac_min_V >= actuator.dac_max_V:
+        raise _err(path, "actuator.dac_min_V", "DAC range reversed: need dac_min_V < dac_max_V")
+    if actuator.amplifier_gain <= 0:
+        raise _err(path, "actuator.amplifier_gain", "must be > 0")
+    if not 1 <= actuator.dac_bits <= 32:
+        raise _err(path, "actuator.dac_bits", "must be between 1 and 32")
+
+    sensor = _take(data.get("sensor", {}), SensorSpec, path, "sensor")
+    if sensor.range_min_m >= sensor.range_max_m:
+        raise _err(path, "sensor.range_min_m", "sensor range reversed: need range_min_m < range_max_m")
+    if not 1 <= sensor.adc_bits <= 32:
+        raise _err(path, "sensor.adc_bits", "must be between 1 and 32")
+    if sensor.noise_rms_m < 0:
+        raise _err(path, "sensor.noise_rms_m", "must be >= 0")
+    if sensor.delay_samples < 0:
+        raise _err(path, "sensor.delay_samples", "must be >= 0")
+
+    variation = _take(data.get("variation", {}), VariationSpec, path, "variation")
+    for p in variation.parameters:
+        if p not in PLANT_KEYS and p not in names:
+            raise _err(path, "variation.parameters",
+                       f"unknown parameter {p!r}; choose from {list(PLANT_KEYS) + names}")
+    if not 0 <= variation.relative < 1:
+        raise _err(path, "variation.relative", "must be in [0, 1)")
+    if variation.design not in ("corners", "grid", "montecarlo"):
+        raise _err(path, "variation.design", "choose corners, grid or montecarlo")
+    if variation.grid_points < 2 or variation.n_samples < 1:
+        raise _err(path, "variation.grid_points", "need grid_points >= 2 and n_samples >= 1")
+
+    simulation = _take(data.get("simulation", {}), SimulationSpec, path, "simulation")
+    if simulation.sign not in ("exact", "smooth"):
+        raise _err(path, "simulation.sign", "choose 'exact' or 'smooth'")
+    if simulation.substeps < 0 or simulation.sign_eps_m_per_s <= 0:
+        raise _err(path, "simulation.substeps", "need substeps >= 0 and sign_eps_m_per_s > 0")
+
+    ident = _take(data.get("identification", {}), IdentificationSpec, path, "identification")
+    for p in ident.fit:
+        if p not in PLANT_KEYS and p not in names:
+            raise _err(path, "identification.fit",
+                       f"unknown parameter {p!r}; choose from {list(PLANT_KEYS) + names}")
+
+    return Problem(name=name, path=path, sha256=sha256, seed=seed,
+                   description=str(data.get("description", "")), linear=lin,
+                   hysteresis_model=model, hysteresis_params=hparams, reference=reference, Ts_s=Ts,
+                   actuator=actuator, sensor=sensor, variation=variation, simulation=simulation,
+                   identification=ident)
+
+
+def load_problem(path: str | Path) -> Problem:
+    """Load and validate a problem file.
+
+    Raises
+    ------
+    ProblemError
+        One line naming the file and key: unknown/missing keys, wrong types, non-physical values.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ProblemError("no such problem file; pass an existing .toml (e.g. problems/thesis.toml)",
+                           where=str(path))
+    raw = path.read_bytes()
+    try:
+        data = tomllib.loads(raw.decode("utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ProblemError(f"not valid TOML ({exc})", where=str(path)) from None
+    return parse_problem(data, str(path), hashlib.sha256(raw).hexdigest())

@@ -1,0 +1,355 @@
+"""Fixed-step sampled-data simulation of the stage with its actuator and sensor chains.
+
+One control period ``k`` (row k of every output holds the values at ``t_k``):
+
+1. measure: ``y_k = ADC(clip(x_k + noise_k))`` (quantised over the sensor range);
+2. control: ``(u_cmd_k, c_{k+1}) = controller(c_k, r_{k+P}, y_k, p_c)`` (P: the controller's preview);
+3. actuate: ``u_k = clip(gain * DAC(clip(u_cmd / gain)), u_min, u_max)``, delayed by the
+   computation delay (the voltage computed from ``y_k`` is applied from ``t_{k+d}``);
+4. integrate the plant over ``[t_k, t_k + Ts)`` with ``u`` held (zero-order hold), RK4 sub-steps
+   chosen for the stiff fast pole.
+
+The whole loop is one named CasADi function ``loop_step`` accumulated over the horizon
+(``mapaccum``) and mapped over scenarios (``map``), so thousands of closed-loop runs for tuning
+are single vectorised calls, and their exact derivatives are available to gradient-based tuning.
+
+Quantisers have zero derivative almost everywhere.  ``quantize="dither"`` replaces each quantiser
+by its additive-noise model (uniform error of one LSB, a fixed seeded sequence) so gradients pass
+through the loop; ``"exact"`` (the default) rounds.  Tuning optimises with ``"dither"`` and reports
+the ``"exact"`` simulation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from studio.controllers.base import ControlContext, Controller
+
+
+@dataclass(frozen=True)
+class IOChain:
+    """Actuator and sensor chain of a sampled-data loop (all SI; None disables a stage).
+
+    Attributes
+    ----------
+    amplifier_gain : float
+        Amplifier voltage gain (actuator V per DAC V).
+    dac_min_V, dac_max_V : float or None
+        DAC output range in V (None: no DAC clip).
+    dac_lsb_V : float or None
+        DAC step in V (None: no quantisation).
+    u_min_V, u_max_V : float or None
+        Amplifier output clip at the actuator in V (None: none).
+    adc_min_m, adc_max_m : float or None
+        Sensor range in m (None: unbounded).
+    adc_lsb_m : float or None
+        Sensor quantisation step in m (None: none).
+    noise_rms_m : float
+        Gaussian sensor noise, RMS, m.
+    delay_samples : int
+        Computation delay in control periods.
+    """
+
+    amplifier_gain: float = 1.0
+    dac_min_V: float | None = None
+    dac_max_V: float | None = None
+    dac_lsb_V: float | None = None
+    u_min_V: float | None = None
+    u_max_V: float | None = None
+    adc_min_m: float | None = None
+    adc_max_m: float | None = None
+    adc_lsb_m: float | None = None
+    noise_rms_m: float = 0.0
+    delay_samples: int = 0
+
+    @classmethod
+    def from_problem(cls, problem, ideal: bool = False) -> "IOChain":
+        """The problem's chain; ``ideal=True``: no quantisation, noise or delay (limits kept)."""
+        a, s = problem.actuator, problem.sensor
+        act_ideal = ideal or a.ideal
+        sen_ideal = ideal or s.ideal
+        return cls(
+            amplifier_gain=a.amplifier_gain,
+            dac_min_V=None if act_ideal else a.dac_min_V,
+            dac_max_V=None if act_ideal else a.dac_max_V,
+            dac_lsb_V=None if act_ideal else a.dac_lsb_V,
+            u_min_V=a.u_min_V,
+            u_max_V=a.u_max_V,
+            adc_min_m=None if sen_ideal else s.range_min_m,
+            adc_max_m=None if sen_ideal else s.range_max_m,
+            adc_lsb_m=None if sen_ideal else s.adc_lsb_m,
+            noise_rms_m=0.0 if sen_ideal else s.noise_rms_m,
+            delay_samples=0 if sen_ideal else s.delay_samples,
+        )
+
+    @classmethod
+    def direct(cls) -> "IOChain":
+        """The voltage is applied exactly as commanded and the position measured exactly."""
+        return cls()
+
+
+def control_context(problem, io: IOChain | None = None) -> ControlContext:
+    """What a controller designed for ``problem`` may know (limits, nominal model, delay)."""
+    io = io or IOChain.from_problem(problem)
+    return ControlContext(
+        Ts_s=problem.Ts_s,
+        u_min_V=problem.actuator.u_min_V,
+        u_max_V=problem.actuator.u_max_V,
+        plant_params=problem.plant_params(),
+        hysteresis=problem.hysteresis(),
+        delay_samples=io.delay_samples,
+    )
+
+
+def _quantise(v, lsb, dither, mode):
+    if lsb is None:
+        return v
+    if mode == "dither":
+        return v + lsb * dither
+    return lsb * ca.floor(v / lsb + 0.5)
+
+
+def _clip(v, lo, hi):
+    if lo is not None:
+        v = ca.fmax(v, lo)
+    if hi is not None:
+        v = ca.fmin(v, hi)
+    return v
+
+
+@dataclass
+class SimResult:
+    """Closed-loop time response (python-control's TimeResponseData in spirit).
+
+    Arrays have shape ``(n_scenarios, n_samples)`` (``squeeze()`` drops a single scenario).
+    Row k holds ``x(t_k)`` and the voltage held over ``[t_k, t_k + Ts)``.
+
+    Attributes
+    ----------
+    t_s : (n,) time, s.
+    r_m : (n,) reference position, m.
+    x_m : true position, m.
+    y_m : measured position (after noise, ADC and range), m.
+    u_V : voltage applied at the actuator, V.
+    u_cmd_V : voltage commanded by the controller, V.
+    states : (n_scenarios, n_states, n) plant states.
+    scenarios : list of dict, the plant-parameter overrides per scenario.
+    """
+
+    t_s: np.ndarray
+    r_m: np.ndarray
+    x_m: np.ndarray
+    y_m: np.ndarray
+    u_V: np.ndarray
+    u_cmd_V: np.ndarray
+    states: np.ndarray
+    scenarios: list = field(default_factory=list)
+    controller: str = ""
+
+    @property
+    def e_m(self) -> np.ndarray:
+        """Tracking error ``r - x`` (true position), m."""
+        return self.r_m - self.x_m
+
+    def scenario(self, i: int) -> "SimResult":
+        return SimResult(self.t_s, self.r_m, self.x_m[i:i + 1], self.y_m[i:i + 1], self.u_V[i:i + 1],
+                         self.u_cmd_V[i:i + 1], self.states[i:i + 1], [self.scenarios[i]],
+                         self.controller)
+
+    def to_dict(self) -> dict:
+        return {
+            "controller": self.controller,
+            "t_s": self.t_s.tolist(),
+            "r_m": self.r_m.tolist(),
+            "x_m": self.x_m.tolist(),
+            "y_m": self.y_m.tolist(),
+            "u_V": self.u_V.tolist(),
+            "scenarios": self.scenarios,
+        }
+
+
+class ClosedLoop:
+    """A plant, a controller and an I/O chain, compiled into CasADi functions.
+
+    Parameters
+    ----------
+    plant : studio.models.plant.Plant
+    controller : studio.controllers.base.Controller
+    io : IOChain
+    Ts_s : float
+        Control period, s.
+    substeps : int or None
+        RK4 sub-steps per period (None: from the fast pole).
+    quantize : {"exact", "dither"}
+        Quantiser model (see module docstring).
+    """
+
+    def __init__(self, plant, controller: Controller, io: IOChain, Ts_s: float,
+                 substeps: int | None = None, quantize: str = "exact"):
+        if quantize not in ("exact", "dither"):
+            raise ValueError("quantize must be 'exact' or 'dither'")
+        self.plant = plant
+        self.controller = controller
+        self.io = io
+        self.Ts_s = float(Ts_s)
+        self.substeps = substeps or plant.substeps_for(Ts_s)
+        self.quantize = quantize
+        self._step = None
+        self._horizon = {}
+
+    @property
+    def n_state(self) -> int:
+        """Loop state: plant, controller, delay buffer, last applied voltage."""
+        return self.plant.n_state + self.controller.n_state + self.io.delay_samples + 1
+
+    def step_function(self) -> ca.Function:
+        """``loop_step(w, r, noise, dither, p_plant, p_ctrl) -> (w_next, out)``;
+        ``out = [x_m, y_m, u_V (applied), u_cmd_V]``."""
+        if self._step is not None:
+            return self._step
+        pl, ctrl, io = self.plant, self.controller, self.io
+        nz, nc, nd = pl.n_state, ctrl.n_state, io.delay_samples
+        w = ca.SX.sym("w", self.n_state)
+        r = ca.SX.sym("r")
+        noise = ca.SX.sym("noise")
+        dither = ca.SX.sym("dither", 2)
+        pp = ca.SX.sym("p_plant", len(pl.param_names))
+        pc = ca.SX.sym("p_ctrl", len(ctrl.param_names))
+        z = w[:nz]
+        c = w[nz:nz + nc]
+        buf = w[nz + nc:nz + nc + nd]
+        u_last = w[nz + nc + nd]
+        x = z[0]
+        y = _clip(x + noise, io.adc_min_m, io.adc_max_m)
+        y = _quantise(y, io.adc_lsb_m, dither[0], self.quantize)
+        u_cmd, c_next = ctrl.function()(c, r, y, pc)
+        g = io.amplifier_gain
+        v_dac = _clip(u_cmd / g, io.dac_min_V, io.dac_max_V)
+        v_dac = _quantise(v_dac, io.dac_lsb_V, dither[1], self.quantize)
+        u_out = _clip(g * v_dac, io.u_min_V, io.u_max_V)
+        if nd > 0:
+            u_app = buf[0]
+            buf_next = ca.vertcat(*[buf[i] for i in range(1, nd)], u_out)
+        else:
+            u_app = u_out
+            buf_next = ca.SX(0, 1)
+        f = pl.functions(self.Ts_s, self.substeps)
+        zj = f["jump"](z, u_app - u_last, pp)
+        z_next = f["step"](zj, u_app, u_app, pp)
+        w_next = ca.vertcat(z_next, c_next, buf_next, u_app)
+        out = ca.vertcat(x, y, u_app, u_cmd)
+        self._step = ca.Function("loop_step", [w, r, noise, dither, pp, pc], [w_next, out],
+                                 ["w", "r", "noise", "dither", "p_plant", "p_ctrl"], ["w_next", "out"])
+        return self._step
+
+    def horizon_function(self, n_samples: int) -> ca.Function:
+        """``loop(w0, r[1xN], noise[1xN], dither[2xN], p_plant, p_ctrl) -> (w[.xN], out[4xN])``."""
+        if n_samples not in self._horizon:
+            self._horizon[n_samples] = self.step_function().mapaccum("loop", n_samples)
+        return self._horizon[n_samples]
+
+    def initial_state(self) -> np.ndarray:
+        w0 = np.zeros(self.n_state)
+        nz = self.plant.n_state
+        w0[nz:nz + self.controller.n_state] = self.controller.init()
+        return w0
+
+    def scenario_function(self, n_samples: int, n_scenarios: int, parallel: str = "serial"):
+        """The horizon function mapped over scenarios: ``p_plant`` is ``(n_par, n_scenarios)``;
+        ``r``, ``noise``, ``dither`` and ``p_ctrl`` are shared."""
+        return self.horizon_function(n_samples).map(n_scenarios, parallel)
+
+    def run(self, r_ctrl_m, noise_m, dither, p_plant: np.ndarray, p_ctrl: np.ndarray):
+        """Numerical run; ``p_plant`` ``(n_par,)`` or ``(n_par, S)``.  Returns ``(w, out)`` arrays
+        of shape ``(S, ., N)``."""
+        n = len(r_ctrl_m)
+        pp = np.atleast_2d(np.asarray(p_plant, float).T).T
+        if pp.ndim == 1:
+            pp = pp[:, None]
+        S = pp.shape[1]
+        f = self.horizon_function(n) if S == 1 else self.scenario_function(n, S)
+        args = [self.initial_state(), np.asarray(r_ctrl_m)[None, :], np.asarray(noise_m)[None, :],
+                np.asarray(dither), pp, np.asarray(p_ctrl, float)]
+        if S > 1:
+            args = [np.tile(args[0][:, None], (1, S)), np.tile(args[1], (1, S)),
+                    np.tile(args[2], (1, S)), np.tile(args[3], (1, S)), pp, args[5]]
+        w, out = f(*args)
+        w = np.array(w).reshape(self.n_state, S, n).transpose(1, 0, 2)
+        # mapaccum returns the state after each step; row k must hold the state at t_k
+        w0 = np.broadcast_to(self.initial_state()[None, :, None], (S, self.n_state, 1))
+        w = np.concatenate([w0, w[:, :, :-1]], axis=2)
+        out = np.array(out).reshape(4, S, n).transpose(1, 0, 2)
+        return w, out
+
+
+def reference_for_controller(problem, controller: Controller, t_s: np.ndarray) -> np.ndarray:
+    """The reference fed to the controller at each sample: ``r(t_{k+P})`` (P = preview)."""
+    P = controller.preview_samples
+    Ts = problem.Ts_s
+    t_ext = t_s + P * Ts
+    return problem.reference_m(t_ext)
+
+
+def noise_sequences(n: int, io: IOChain, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Seeded sensor noise (m, shape (n,)) and quantiser dithers (shape (2, n), in LSB, U(-1/2, 1/2))."""
+    rng = np.random.default_rng(seed)
+    noise = rng.standard_normal(n) * io.noise_rms_m
+    dither = rng.uniform(-0.5, 0.5, size=(2, n))
+    return noise, dither
+
+
+def simulate(problem, controller: Controller | None = None, *, scenarios: list[dict] | None = None,
+             io: IOChain | None = None, quantize: str = "exact", seed: int | None = None,
+             r_ctrl: np.ndarray | None = None, t_s: np.ndarray | None = None,
+             plant=None) -> SimResult:
+    """Simulate ``controller`` on ``problem`` (closed loop; open loop if the controller ignores y).
+
+    Parameters
+    ----------
+    problem : studio.problem.Problem
+    controller : Controller, optional
+        Default: the static inverse of the reference (open loop, ``u = K r / T``).
+    scenarios : list of dict, optional
+        Plant-parameter overrides per scenario (default: nominal only; ``problem.scenarios()``
+        for the whole variation set).
+    io : IOChain, optional
+        Default: the problem's chain.
+    quantize : {"exact", "dither"}
+    seed : int, optional
+        Noise seed (default: the problem's seed).
+    r_ctrl : array, optional
+        What the controller receives on its ``r`` channel at each sample (default: the problem's
+        reference with the controller's preview); with :class:`OpenLoopVoltage` the voltage in V.
+    t_s : array, optional
+        Time grid (default: the problem's).
+    plant : Plant, optional
+        Default: ``problem.plant()``.
+
+    Returns
+    -------
+    SimResult
+    """
+    from studio.controllers.open_loop import StaticInverse
+
+    io = io or IOChain.from_problem(problem)
+    plant = plant or problem.plant()
+    if controller is None:
+        controller = StaticInverse(control_context(problem, io))
+    t = problem.time_s() if t_s is None else np.asarray(t_s, float)
+    if r_ctrl is None:
+        r = problem.reference_m(t)
+        rc = reference_for_controller(problem, controller, t)
+    else:
+        r = rc = np.asarray(r_ctrl, float)
+    scen = scenarios if scenarios is not None else [{}]
+    pp = np.stack([plant.param_vector(s) for s in scen], axis=1)
+    noise, dither = noise_sequences(len(t), io, problem.seed if seed is None else seed)
+    loop = ClosedLoop(plant, controller, io, problem.Ts_s,
+                      substeps=problem.simulation.substeps or None, quantize=quantize)
+    w, out = loop.run(rc, noise, dither, pp, controller.param_vector())
+    nz = plant.n_state
+    return SimResult(t_s=t, r_m=r, x_m=out[:, 0], y_m=out[:, 1], u_V=out[:, 2], u_cmd_V=out[:, 3],
+                     states=w[:, :nz], scenarios=scen, controller=controller.name)
