@@ -99,9 +99,11 @@ class VariationSpec:
 
 @dataclass(frozen=True)
 class SimulationSpec:
-    """Integrator options: RK4 ``substeps`` per control period (0: chosen from the fast pole) and
-    the sign used by the hysteresis model (``exact``, or ``smooth`` with ``sign_eps_m_per_s``)."""
+    """Integrator options: ``integrator`` (``exp``: exact linear part, the default; ``rk4``),
+    ``substeps`` per control period (0: automatic) and the sign used by the hysteresis model
+    (``exact``, or ``smooth`` with ``sign_eps_m_per_s``)."""
 
+    integrator: str = "exp"
     substeps: int = 0
     sign: str = "exact"
     sign_eps_m_per_s: float = 1e-6
@@ -374,6 +376,8 @@ def parse_problem(data: dict, path: str = "<problem>", sha256: str = "") -> Prob
         raise _err(path, "variation.grid_points", "need grid_points >= 2 and n_samples >= 1")
 
     simulation = _take(data.get("simulation", {}), SimulationSpec, path, "simulation")
+    if simulation.integrator not in ("exp", "rk4"):
+        raise _err(path, "simulation.integrator", "choose 'exp' or 'rk4'")
     if simulation.sign not in ("exact", "smooth"):
         raise _err(path, "simulation.sign", "choose 'exact' or 'smooth'")
     if simulation.substeps < 0 or simulation.sign_eps_m_per_s <= 0:

@@ -185,17 +185,20 @@ class ClosedLoop:
         RK4 sub-steps per period (None: from the fast pole).
     quantize : {"exact", "dither"}
         Quantiser model (see module docstring).
+    integrator : {"exp", "rk4"}
+        Plant integrator (see :meth:`studio.models.plant.Plant.functions`).
     """
 
     def __init__(self, plant, controller: Controller, io: IOChain, Ts_s: float,
-                 substeps: int | None = None, quantize: str = "exact"):
+                 substeps: int | None = None, quantize: str = "exact", integrator: str = "exp"):
         if quantize not in ("exact", "dither"):
             raise ValueError("quantize must be 'exact' or 'dither'")
         self.plant = plant
         self.controller = controller
         self.io = io
         self.Ts_s = float(Ts_s)
-        self.substeps = substeps or plant.substeps_for(Ts_s)
+        self.integrator = integrator
+        self.substeps = substeps or plant.substeps_for(Ts_s, integrator)
         self.quantize = quantize
         self._step = None
         self._horizon = {}
@@ -236,7 +239,7 @@ class ClosedLoop:
         else:
             u_app = u_out
             buf_next = ca.SX(0, 1)
-        f = pl.functions(self.Ts_s, self.substeps)
+        f = pl.functions(self.Ts_s, self.substeps, self.integrator)
         zj = f["jump"](z, u_app - u_last, pp)
         z_next = f["step"](zj, u_app, u_app, pp)
         w_next = ca.vertcat(z_next, c_next, buf_next, u_app)
@@ -348,7 +351,8 @@ def simulate(problem, controller: Controller | None = None, *, scenarios: list[d
     pp = np.stack([plant.param_vector(s) for s in scen], axis=1)
     noise, dither = noise_sequences(len(t), io, problem.seed if seed is None else seed)
     loop = ClosedLoop(plant, controller, io, problem.Ts_s,
-                      substeps=problem.simulation.substeps or None, quantize=quantize)
+                      substeps=problem.simulation.substeps or None, quantize=quantize,
+                      integrator=problem.simulation.integrator)
     w, out = loop.run(rc, noise, dither, pp, controller.param_vector())
     nz = plant.n_state
     return SimResult(t_s=t, r_m=r, x_m=out[:, 0], y_m=out[:, 1], u_V=out[:, 2], u_cmd_V=out[:, 3],

@@ -151,7 +151,8 @@ def c_float_literal(value: float) -> str:
         E.g. ``"0.1f"``, ``"-20.0f"``, ``"1e-05f"``; negative values carry their sign, so wrap
         the literal in parentheses where an operator could precede it.
     """
-    v32 = np.float32(value)
+    with np.errstate(over="ignore"):
+        v32 = np.float32(value)
     if not np.isfinite(v32):
         raise ValueError(f"{value!r} is not finite in single precision")
     text = str(v32)  # numpy prints the shortest string that round-trips in float32
@@ -207,7 +208,8 @@ def floatify(source: str) -> FloatifyResult:
         if suffix in ("f", "F"):
             continue
         value = float(digits)
-        v32 = np.float32(value)
+        with np.errstate(over="ignore"):  # overflow is reported below, not warned about
+            v32 = np.float32(value)
         if not np.isfinite(v32):
             warnings.append(f"constant {digits} overflows single precision; written as infinity")
             replacement = "((float)HUGE_VAL)"

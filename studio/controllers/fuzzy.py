@@ -17,24 +17,32 @@ Input sets
     never vanishes, however large the error.
 
 Output sets
-    Given ordered centres ``c0 <= c1 <= c2 <= c3 <= c4`` (V), set ``i`` is a triangle peaking at
-    ``c_i`` with its feet at the neighbouring centres ``c_{i-1}`` and ``c_{i+1}``; the two end
-    sets are symmetric about their centre (feet at ``c0 - (c1 - c0)`` and
-    ``c4 + (c4 - c3)``).  So only adjacent output sets overlap, and the output universe is
-    ``[2 c0 - c1, 2 c4 - c3]``.  With these end sets a saturated error (only NL or PL firing)
-    yields exactly ``c0`` or ``c4`` under every defuzzification.
+    Given increasing centres ``c0 <= c1 <= c2 <= c3 <= c4`` (V), set ``i`` is a *symmetric*
+    triangle on ``[c_i - h_i, c_i + h_i]``; by default ``h_i`` is the distance to the nearer
+    neighbouring centre (the end sets use their only neighbour), and given half-widths are
+    clipped to it.  So a set never reaches past its neighbours' centres and at most two adjacent
+    sets overlap; the output universe is ``[c0 - h0, c4 + h4]``.  Symmetric sets make the
+    centres mean what they say: when one rule fires alone (``e`` at an input peak, or beyond
+    the outer peaks) every defuzzification returns its centre.  (Triangles with their feet at
+    the neighbouring centres would not: a fully fired asymmetric set has its centroid at
+    ``(c_{i-1} + c_i + c_{i+1}) / 3``, and centre of gravity then becomes non-monotone in ``e``
+    when neighbouring spacings differ strongly, because the centroid of a clipped asymmetric
+    set moves towards its long side as its firing drops.)
 
-Centre of gravity is computed *exactly*: on each interval between neighbouring centres the
-aggregated membership is ``max(min(a, 1 - s), min(b, s))`` in the normalised coordinate ``s``,
-whose area and first moment have closed forms (no output grid).  A sampled universe of ``n_grid``
-points (trapezoidal centroid of the piecewise-linear interpolant, as toolboxes do) is available
-for comparison with sampled implementations.
+Centre of gravity is computed *exactly* in closed form: with at most two sets overlapping, the
+max-aggregate equals the sum of the clipped sets minus the pairwise overlaps, each of which is a
+clipped triangle (no output grid).  Centre of sums is the same sum without the overlap
+correction.  A sampled universe of ``n_grid`` points (trapezoidal centroid of the
+piecewise-linear interpolant, as toolboxes do) is available for comparison with sampled
+implementations.
 
 Everything is branch-free (``fmin``, ``fmax``, ``if_else``), so the same expression serves
 simulation, gradient-based tuning and C export.
 """
 
 from __future__ import annotations
+
+import functools
 
 import casadi as ca
 import numpy as np
@@ -91,71 +99,88 @@ def input_memberships(e, breakpoints):
 
 
 def _F0(w, t):
-    """``int_0^t min(w, s) ds`` for ``0 <= t <= 1`` (branch-free)."""
+    """``int_0^t min(w, s) ds`` for ``t, w >= 0`` (branch-free)."""
     m = ca.fmin(t, w)
     return 0.5 * m * m + w * (t - m)
 
 
 def _F1(w, t):
-    """``int_0^t s min(w, s) ds`` for ``0 <= t <= 1`` (branch-free)."""
+    """``int_0^t s min(w, s) ds`` for ``t, w >= 0`` (branch-free)."""
     m = ca.fmin(t, w)
     return m * m * m / 3.0 + 0.5 * w * (t * t - m * m)
 
 
-def _ramp_integrals(w):
-    """Area and first moment of ``min(w, s)`` over ``s in [0, 1]`` (``0 <= w <= 1``)."""
-    return w - 0.5 * w * w, 0.5 * w - w * w * w / 6.0
+def output_half_widths(centres, half_widths=None):
+    """Half-widths of the symmetric output triangles.
+
+    Parameters
+    ----------
+    centres : sequence of 5
+        Increasing output centres.
+    half_widths : sequence of 5, optional
+        Requested half-widths; default: the distance to the nearer neighbouring centre (the end
+        sets use their only neighbour).
+
+    Returns
+    -------
+    list of 5
+        ``h_i = min(requested_i, c_i - c_{i-1}, c_{i+1} - c_i)``: a set never reaches past its
+        neighbours' centres, so at most two (adjacent) sets overlap anywhere.
+    """
+    c = list(centres)
+    d = [c[i + 1] - c[i] for i in range(4)]
+    near = [d[0]] + [ca.fmin(d[i - 1], d[i]) for i in (1, 2, 3)] + [d[3]]
+    if half_widths is None:
+        return near
+    hw = list(half_widths)
+    if len(hw) != 5:
+        raise DesignError(f"fuzzy: need 5 output half-widths, got {len(hw)}")
+    return [ca.fmin(hw[i], near[i]) for i in range(5)]
 
 
-def _cog_exact(w, c):
-    """Exact centroid of ``max_i min(w_i, T_i(v))`` for the neighbour-footed output triangles."""
+def _sums(w, c, h, overlap=True):
+    """Area and first moment of the aggregated output, in closed form.
+
+    Each clipped symmetric set has area ``h w (2 - w)`` centred on ``c``.  With at most two
+    sets overlapping, ``max`` aggregation equals the sum minus the pairwise ``min``
+    (inclusion-exclusion), and ``min`` of two adjacent clipped sets is the triangle under their
+    facing edges clipped at the lower firing level.  ``overlap=False`` gives the centre of sums.
+    """
     area = 0.0
     moment = 0.0
-    # Left half of the first set: v = c0 - h + h s with membership min(w0, s).
-    h = c[1] - c[0]
-    a0, m0 = _ramp_integrals(w[0])
-    area += h * a0
-    moment += h * ((c[0] - h) * a0 + h * m0)
-    # Between neighbouring centres only sets i (falling, min(a, 1 - s)) and i + 1 (rising,
-    # min(b, s)) are non-zero; the falling curve dominates left of the crossing s*.
+    for i in range(5):
+        a = h[i] * w[i] * (2.0 - w[i])
+        area += a
+        moment += c[i] * a
+    if not overlap:
+        return area, moment
     for i in range(4):
-        a, b = w[i], w[i + 1]
-        L = c[i + 1] - c[i]
-        s_star = ca.if_else(a <= b, ca.fmin(a, 0.5), 1.0 - ca.fmin(b, 0.5))
-        lo = 1.0 - s_star
-        fa0, fa1 = _ramp_integrals(a)
-        fb0, fb1 = _ramp_integrals(b)
-        # Falling part mirrored onto the rising ramp: int_0^{s*} min(a, 1-s) ds = int_lo^1 min(a, t) dt.
-        ia0 = fa0 - _F0(a, lo)
-        ia1 = fa1 - _F1(a, lo)
-        ib0 = fb0 - _F0(b, s_star)
-        ib1 = fb1 - _F1(b, s_star)
-        A = ia0 + ib0
-        M = ia0 - ia1 + ib1
-        area += L * A
-        moment += L * (c[i] * A + L * M)
-    # Right half of the last set: v = c4 + h s with membership min(w4, 1 - s).
-    h = c[4] - c[3]
-    a4, m4 = _ramp_integrals(w[4])
-    area += h * a4
-    moment += h * (c[4] * a4 + h * (a4 - m4))
+        hl, hr = h[i], h[i + 1]
+        q1 = c[i] + hl  # right foot of set i (end of its falling edge)
+        q2 = c[i + 1] - hr  # left foot of set i + 1 (start of its rising edge)
+        hs = hl + hr
+        # The facing edges cross at height H; no overlap when the feet do not cross.
+        H = ca.fmax(q1 - q2, 0.0) / ca.fmax(hs, _TINY)
+        m = ca.fmin(ca.fmin(w[i], w[i + 1]), H)
+        f0 = _F0(m, H)
+        f1 = _F1(m, H)
+        area -= hs * f0
+        moment -= f0 * (hr * q2 + hl * q1) + f1 * (hr * hr - hl * hl)
     return area, moment
 
 
-def _cog_grid(w, c, n_grid):
+def _cog_grid(w, c, h, n_grid):
     """Trapezoidal centroid of the aggregate sampled at ``n_grid`` uniform points."""
-    lo = 2 * c[0] - c[1]
-    hi = 2 * c[4] - c[3]
-    feet = [lo] + list(c) + [hi]
-    k_up = [1.0 / (feet[i + 1] - feet[i]) for i in range(5)]
-    k_dn = [1.0 / (feet[i + 2] - feet[i + 1]) for i in range(5)]
+    lo = c[0] - h[0]
+    hi = c[4] + h[4]
+    k = [1.0 / h[i] for i in range(5)]
     dx = (hi - lo) / (n_grid - 1)
     xs = [lo + dx * j for j in range(n_grid)]
     ys = []
     for x in xs:
         y = 0.0
         for i in range(5):
-            tri = ca.fmax(ca.fmin((x - feet[i]) * k_up[i], (feet[i + 2] - x) * k_dn[i]), 0.0)
+            tri = ca.fmax(1.0 - ca.fabs(x - c[i]) * k[i], 0.0)
             y = ca.fmax(y, ca.fmin(w[i], tri))
         ys.append(y)
     area = 0.0
@@ -167,23 +192,8 @@ def _cog_grid(w, c, n_grid):
     return area, moment
 
 
-def _cos(w, c):
-    """Area and moment sums of the individually clipped output sets (centre of sums)."""
-    feet = [2 * c[0] - c[1]] + list(c) + [2 * c[4] - c[3]]
-    area = 0.0
-    moment = 0.0
-    for i in range(5):
-        hl = feet[i + 1] - feet[i]
-        hr = feet[i + 2] - feet[i + 1]
-        a, m = _ramp_integrals(w[i])
-        area += (hl + hr) * a
-        moment += hl * ((c[i] - hl) * a + hl * m) + hr * (c[i] * a + hr * (a - m))
-    return area, moment
-
-
-def _mom(w, c):
+def _mom(w, c, h):
     """Mean of maxima: centroid of the set where the aggregate reaches its maximum."""
-    feet = [2 * c[0] - c[1]] + list(c) + [2 * c[4] - c[3]]
     wmax = w[0]
     for i in range(1, 5):
         wmax = ca.fmax(wmax, w[i])
@@ -192,23 +202,21 @@ def _mom(w, c):
     num_pts = 0.0
     n_pts = 0.0
     for i in range(5):
-        hl = feet[i + 1] - feet[i]
-        hr = feet[i + 2] - feet[i + 1]
         top = w[i] >= wmax  # 1 for the rule(s) reaching the maximum, else 0
-        length = (1.0 - wmax) * (hl + hr)  # plateau of set i clipped at wmax
-        mid = c[i] + 0.5 * (1.0 - wmax) * (hr - hl)
-        num += top * length * mid
+        length = 2.0 * (1.0 - wmax) * h[i]  # plateau of set i clipped at wmax, centred on c_i
+        num += top * length * c[i]
         den += top * length
         num_pts += top * c[i]
         n_pts += top
-    # With the Ruspini input partition the maximum is >= 1/2, so plateaus of different sets never
-    # overlap (they touch at 1/2), and the length-weighted mean is the centre of the maximiser
-    # set.  At maximum 1 the plateau shrinks to the single point c_i: use it directly.
+    # The Ruspini input partition keeps the maximum >= 1/2, and h_i is at most the distance to a
+    # neighbour, so plateaus of different sets never overlap: the length-weighted mean is the
+    # centroid of the maximiser set.  At maximum 1 the plateau is the single point c_i.
     pts = num_pts / ca.fmax(n_pts, 1.0)
     return ca.if_else(den > _TINY, num / ca.fmax(den, _TINY), pts)
 
 
-def fuzzy_inference(e, breakpoints, centres, method: str = "cog", n_grid: int | None = None):
+def fuzzy_inference(e, breakpoints, centres, method: str = "cog", n_grid: int | None = None,
+                    half_widths=None):
     """Mamdani inference of the thesis' five-rule fuzzy controller.
 
     Parameters
@@ -220,19 +228,23 @@ def fuzzy_inference(e, breakpoints, centres, method: str = "cog", n_grid: int | 
         shoulders, see the module docstring).
     centres : sequence of 5
         Increasing centres of the output sets "-ve", "-med ve", "Z", "+med ve", "+ve" (in the
-        output's unit, V for an absolute fuzzy controller).  Each output set is a triangle with
-        its feet at the neighbouring centres; the end sets are symmetric.
+        output's unit, V for an absolute fuzzy controller).
     method : {"cog", "cos", "mom"}
         Defuzzification: centre of gravity of the max-aggregated output (default, the thesis'
         choice), centre of sums (centroid of the sum of the clipped sets, overlaps counted
-        twice), or mean of maxima (centre of the set where the aggregate is largest; a
-        discontinuous function of ``e`` at equal firing of two rules, so not for gradient
+        twice), or mean of maxima (centroid of the set where the aggregate is largest; a
+        staircase in ``e`` that jumps where two rules fire equally, so not for gradient
         tuning).  ``"centroid"``, ``"centre_of_sums"`` and ``"mean_of_maxima"`` are accepted.
     n_grid : int or None
         Only for ``"cog"``: None (default) computes the exact centroid in closed form; an
         integer ``>= 2`` samples the aggregate at ``n_grid`` uniform points of the output
-        universe ``[2 c0 - c1, 2 c4 - c3]`` and takes the centroid of its piecewise-linear
-        interpolant (requires strictly increasing centres).
+        universe ``[c0 - h0, c4 + h4]`` and takes the centroid of its piecewise-linear
+        interpolant (requires strictly increasing centres).  The sampled centroid ripples
+        with the grid (it is not exactly monotone in ``e``, unlike the exact one) and costs
+        about 51 operations per grid point.
+    half_widths : sequence of 5, optional
+        Half-widths of the symmetric output triangles, see :func:`output_half_widths`
+        (default: distance to the nearer neighbouring centre).
 
     Returns
     -------
@@ -242,9 +254,9 @@ def fuzzy_inference(e, breakpoints, centres, method: str = "cog", n_grid: int | 
     Notes
     -----
     Zero total membership cannot come from the input (the shoulder sets fire with total
-    strength 1 for every error); it arises only for degenerate output sets of zero width (all
-    centres equal).  Then the total area is zero and the output falls back to the Z centre
-    ``c2`` (mean of maxima: the centre of the most fired set), instead of 0/0.
+    strength 1 for every error); it arises only for degenerate output sets of zero width (equal
+    centres).  Then the total area is zero and the output falls back to the Z centre ``c2``
+    (mean of maxima: the mean centre of the most fired sets), instead of 0/0.
     """
     m = _ALIASES.get(method.lower(), method.lower())
     if m not in METHODS:
@@ -254,25 +266,44 @@ def fuzzy_inference(e, breakpoints, centres, method: str = "cog", n_grid: int | 
     c = list(centres)
     if len(c) != 5:
         raise DesignError(f"fuzzy: need 5 output centres, got {len(c)}")
-    numeric = not any(_is_symbolic(x) for x in [e, *breakpoints, *c])
-    as_float = numeric and not isinstance(e, ca.DM)
+    hw = None if half_widths is None else list(half_widths)
+    if hw is not None and len(hw) != 5:
+        raise DesignError(f"fuzzy: need 5 output half-widths, got {len(hw)}")
+    numeric = not any(_is_symbolic(x) for x in [e, *breakpoints, *c, *(hw or [])])
     if numeric:
-        # DM arithmetic evaluates the very same branch-free formulas numerically.
-        e = ca.DM(float(e) if as_float else e)
-        breakpoints = [ca.DM(float(x)) for x in breakpoints]
-        c = [ca.DM(float(x)) for x in c]
+        # Evaluate the very same symbolic expression, built once per option set.
+        fun = _numeric_function(m, None if n_grid is None else int(n_grid), hw is not None)
+        args = [e, ca.DM([float(x) for x in breakpoints]), ca.DM([float(x) for x in c])]
+        if hw is not None:
+            args.append(ca.DM([float(x) for x in hw]))
+        u = fun(*args)
+        return u if isinstance(e, ca.DM) else float(u)
     w = input_memberships(e, breakpoints)
+    h = output_half_widths(c, hw)
     if m == "mom":
-        u = _mom(w, c)
+        u = _mom(w, c, h)
     else:
-        if m == "cos":
-            area, moment = _cos(w, c)
-        elif n_grid is None:
-            area, moment = _cog_exact(w, c)
+        if n_grid is None:
+            area, moment = _sums(w, c, h, overlap=(m == "cog"))
         else:
-            area, moment = _cog_grid(w, c, int(n_grid))
+            area, moment = _cog_grid(w, c, h, int(n_grid))
         u = ca.if_else(area > _TINY, moment / ca.fmax(area, _TINY), c[2])
-    return float(u) if as_float else u
+    return u
+
+
+@functools.lru_cache(maxsize=None)
+def _numeric_function(method: str, n_grid: int | None, with_half_widths: bool) -> ca.Function:
+    e = ca.SX.sym("e")
+    b = ca.SX.sym("b", 5)
+    c = ca.SX.sym("c", 5)
+    ins = [e, b, c]
+    hw = None
+    if with_half_widths:
+        hw = ca.SX.sym("h", 5)
+        ins.append(hw)
+        hw = ca.vertsplit(hw)
+    u = fuzzy_inference(e, ca.vertsplit(b), ca.vertsplit(c), method, n_grid, hw)
+    return ca.Function("fuzzy_inference", ins, [u])
 
 
 def symmetric_design(e_pm, de_pl, u_pm, du_pl):
@@ -302,11 +333,13 @@ def symmetric_design(e_pm, de_pl, u_pm, du_pl):
 class FuzzyController(Controller):
     """Fuzzy feedback of the position error on top of an optional feedforward.
 
-    ``u = sat(u_ff + u_fb)`` with ``e = r - y`` and, in the default ``mode="absolute"``,
+    ``u_k = sat(u_ff,k + u_fb,k)`` with ``e_k = r_k - y_k`` and, in the default
+    ``mode="absolute"``,
 
-        ``u_fb = F(e) + x_I``,  ``x_I += Ts ki e`` (conditional integration),
+        ``x_{k+1} = x_k + Ts ki e_k`` (conditional integration),  ``u_fb,k = F(e_k) + x_{k+1}``,
 
-    or, with ``mode="incremental"`` (fuzzy-PI), ``u_fb = x``, ``x += Ts (F(e) + ki e)``.
+    or, with ``mode="incremental"`` (fuzzy-PI), ``x_{k+1} = x_k + Ts (F(e_k) + ki e_k)``,
+    ``u_fb,k = x_{k+1}``; the new sample acts at once (backward-Euler integration).
     ``F`` is :func:`fuzzy_inference` with the symmetric design of :func:`symmetric_design`.
 
     Parameters

@@ -140,17 +140,101 @@ class Plant:
         """Magnitude of the fastest linear pole, rad/s (what an explicit integrator must respect)."""
         return float(np.max(np.abs(self.linear.poles_rad_per_s)))
 
-    def substeps_for(self, Ts_s: float, h_lambda_max: float = 0.25) -> int:
-        """Number of RK4 sub-steps per control period so that ``h |lambda_fast| <= h_lambda_max``.
+    def substeps_for(self, Ts_s: float, integrator: str = "exp", h_lambda_max: float = 0.25,
+                     h_max_s: float = 1e-4) -> int:
+        """Sub-steps per control period.
 
-        RK4's stability limit on the negative real axis is ``h |lambda| ~ 2.78``; 0.25 keeps the
-        fast mode's local error around (0.25)^5/120 ~ 1e-5 relative, far below a nanometre over
-        the thesis benchmark (checked against Radau in the tests).
+        ``"rk4"``: so that ``h |lambda_fast| <= h_lambda_max`` (RK4's stability limit on the
+        negative real axis is ``h |lambda| ~ 2.78``; 0.25 keeps the fast mode's local error near
+        (0.25)^5/120 ~ 1e-5 relative).  ``"exp"``: the linear part is exact for any step, so the
+        sub-step only has to resolve the hysteretic force and direction reversals in time:
+        ``h <= h_max_s`` (1e-4 s: 0.1 nm RMS agreement with a Radau reference on the thesis
+        benchmark, see tests/models/test_plant.py).
         """
-        return max(1, int(math.ceil(Ts_s * self.fast_pole_rad_per_s() / h_lambda_max)))
+        if integrator == "rk4":
+            return max(1, int(math.ceil(Ts_s * self.fast_pole_rad_per_s() / h_lambda_max - 1e-9)))
+        return max(1, int(math.ceil(Ts_s / h_max_s - 1e-9)))
 
-    def functions(self, Ts_s: float, substeps: int | None = None) -> dict:
+    def _linear_discretisation(self, p, h):
+        """Exact discretisation of ``[x, v]' = A [x, v] + B f`` over ``h`` (f in N).
+
+        Returns ``(Phi, Gamma, Gamma2)`` as CasADi expressions of the parameters:
+        ``z(h) = Phi z0 + Gamma f0 + Gamma2 (f1 - f0) / h`` for a force going linearly from f0 to
+        f1 (a zero-order hold is f1 = f0).  ``expm`` of the 2x2 matrix in closed form,
+        ``e^{tau h} [c I + s (A - tau I)]`` with ``c = cosh(dh)``, ``s = sinh(dh)/d`` for real
+        poles and ``cos``/``sin`` for complex ones, so it stays symbolic in M, D, K (scenarios,
+        identification) and exact for the stiff fast pole.
+        """
+        M, D, K = p[0], p[1], p[2]
+        tau = -D / (2 * M)
+        d2 = tau ** 2 - K / M
+        # keep |d2| away from 0, where sinh(dh)/d is 0/0 (critical damping): the perturbation
+        # (1e-12 relative) is far below double-precision effects on the response
+        small = 1e-12 * (tau ** 2 + K / M)
+        d2s = ca.if_else(ca.fabs(d2) < small, ca.if_else(d2 >= 0, small, -small), d2)
+        dr = ca.sqrt(ca.fabs(d2s))
+        c = ca.if_else(d2s > 0, ca.cosh(dr * h), ca.cos(dr * h))
+        sn = ca.if_else(d2s > 0, ca.sinh(dr * h), ca.sin(dr * h)) / dr
+        A = ca.vertcat(ca.horzcat(0, 1), ca.horzcat(-K / M, -D / M))
+        eye = ca.SX.eye(2)
+        Phi = ca.exp(tau * h) * (c * eye + sn * (A - tau * eye))
+        B = ca.vertcat(0, 1 / M)
+        Ainv = ca.vertcat(ca.horzcat(-D / K, -M / K), ca.horzcat(1, 0))
+        Gamma = Ainv @ (Phi - eye) @ B
+        Gamma2 = Ainv @ (Gamma - h * B)
+        return Phi, Gamma, Gamma2
+
+    def _exp_substep(self, z, u0, u1, p, h, eps):
+        """One sub-step of the exponential integrator (voltage linear from u0 to u1).
+
+        The linear part is integrated exactly; the hysteretic force, which varies slowly over a
+        sub-step, enters as a first-order hold between its values at both ends (predictor-
+        corrector: predict the end position with the force held, advance the hysteresis state by
+        the travelled distance, correct).  The hysteresis state itself is advanced in its own
+        driving variable (``Hysteresis.advance``), exactly as the model is defined between
+        reversals.
+        """
+        M, D, K, T = p[0], p[1], p[2], p[3]
+        Phi, Gam, Gam2 = self._linear_discretisation(p, h)
+        xv = z[:2]
+        if self.hysteresis is None:
+            f0, f1 = T * u0, T * u1
+            xv1 = Phi @ xv + Gam * f0 + Gam2 * (f1 - f0) / h
+            return xv1
+        hy = self.hysteresis
+        ph = p[4:]
+        q0 = z[2:]
+        from studio.models.hysteresis import sign
+
+        if hy.driver == "u":
+            q1 = hy.advance(q0, u1 - u0, ph, eps)
+            fh0 = hy.force(q0, 0, ph, p[:4])
+            fh1 = hy.force(q1, 0, ph, p[:4])
+            f0, f1 = T * u0 - fh0, T * u1 - fh1
+            xv1 = Phi @ xv + Gam * f0 + Gam2 * (f1 - f0) / h
+            return ca.vertcat(xv1, q1)
+        fh0 = hy.force(q0, sign(z[1], eps), ph, p[:4])
+        f0, f1 = T * u0 - fh0, T * u1 - fh0
+        xv_pred = Phi @ xv + Gam * f0 + Gam2 * (f1 - f0) / h
+        q_pred = hy.advance(q0, xv_pred[0] - xv[0], ph, eps)
+        fh1 = hy.force(q_pred, sign(xv_pred[1], eps), ph, p[:4])
+        f1 = T * u1 - fh1
+        xv1 = Phi @ xv + Gam * f0 + Gam2 * (f1 - f0) / h
+        q1 = hy.advance(q0, xv1[0] - xv[0], ph, eps)
+        return ca.vertcat(xv1, q1)
+
+    def functions(self, Ts_s: float, substeps: int | None = None, integrator: str = "exp") -> dict:
         """Named CasADi functions of the plant.
+
+        Parameters
+        ----------
+        Ts_s : float
+            Period of one ``step``, s.
+        substeps : int, optional
+            Sub-steps per period (default :meth:`substeps_for`).
+        integrator : {"exp", "rk4"}
+            ``"exp"`` (default): exact linear part, hysteresis advanced in its driving variable;
+            ``"rk4"``: classical RK4 on the full state (the cross-check).
 
         Returns
         -------
@@ -158,13 +242,15 @@ class Plant:
             ``rhs(z, u, du, p) -> (z_dot, fh_N)``: continuous dynamics; ``u`` in V, ``du`` its
             rate in V/s (used by voltage-driven hysteresis only);
             ``step(z, u0, u1, p) -> z_next``: one period ``Ts_s`` with the voltage going linearly
-            from ``u0`` to ``u1`` (``u0 = u1`` is a zero-order hold), RK4 with ``substeps``;
+            from ``u0`` to ``u1`` (``u0 = u1`` is a zero-order hold);
             ``jump(z, du, p) -> z_next``: the effect of an instantaneous voltage jump ``du``
             (identity unless the hysteresis is voltage-driven: then exact in the voltage domain);
             ``force(z, p) -> fh_N``.
         """
-        n_sub = substeps or self.substeps_for(Ts_s)
-        key = (Ts_s, n_sub)
+        if integrator not in ("exp", "rk4"):
+            raise ValueError("integrator must be 'exp' or 'rk4'")
+        n_sub = substeps or self.substeps_for(Ts_s, integrator)
+        key = (Ts_s, n_sub, integrator)
         if key in self._cache:
             return self._cache[key]
         nz, npar = self.n_state, len(self.param_names)
@@ -184,8 +270,11 @@ class Plant:
         for j in range(n_sub):
             t0 = j * h
             ua = u0 + slope_u * t0
-            um = u0 + slope_u * (t0 + h / 2)
             ub = u0 + slope_u * (t0 + h)
+            if integrator == "exp":
+                zk = self._exp_substep(zk, ua, ub, p, h, eps)
+                continue
+            um = u0 + slope_u * (t0 + h / 2)
             k1 = rhs(zk, ua, slope_u, p)[0]
             k2 = rhs(zk + h / 2 * k1, um, slope_u, p)[0]
             k3 = rhs(zk + h / 2 * k2, um, slope_u, p)[0]
@@ -193,22 +282,14 @@ class Plant:
             zk = zk + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
         step = ca.Function("plant_step", [z, u0, u1, p], [zk], ["z", "u0", "u1", "p"], ["z_next"])
         if self.voltage_driven:
-            hq = self.hysteresis
-            qn = hq.advance(z[2:], du, p[4:], eps)
+            qn = self.hysteresis.advance(z[2:], du, p[4:], eps)
             zj = ca.vertcat(z[0], z[1], qn)
         else:
             zj = z
         jump = ca.Function("plant_jump", [z, du, p], [zj], ["z", "du", "p"], ["z_next"])
-        force = ca.Function("plant_force", [z, p], [self._rhs(z, 0, 0, p, eps)[1] if self.hysteresis
-                                                   is not None and not self.voltage_driven
-                                                   else self._force_expr(z, p)],
+        force = ca.Function("plant_force", [z, p], [self._rhs(z, 0, 0, p, eps)[1]],
                             ["z", "p"], ["fh_N"])
-        out = {"rhs": rhs, "step": step, "jump": jump, "force": force, "substeps": n_sub}
+        out = {"rhs": rhs, "step": step, "jump": jump, "force": force, "substeps": n_sub,
+               "integrator": integrator}
         self._cache[key] = out
         return out
-
-    def _force_expr(self, z, p):
-        if self.hysteresis is None:
-            return ca.SX(0)
-        # The direction at rest is undefined; report the force with s = +1 for the output map.
-        return self.hysteresis.force(z[2:], 1.0, p[4:], p[:4])

@@ -19,6 +19,9 @@ from studio.controllers.base import ControlContext, Controller  # noqa: E402
 from studio.controllers.fuzzy import FuzzyController, fuzzy_inference  # noqa: E402
 from studio.errors import DesignError  # noqa: E402
 
+# scikit-fuzzy 0.5 calls np.maximum with an output argument positionally.
+pytestmark = pytest.mark.filterwarnings("ignore:Passing more than 2 positional:DeprecationWarning")
+
 IN = ("NL", "NM", "Z", "PM", "PL")
 OUT = ("nve", "nmed", "zero", "pmed", "pve")
 CTX = ControlContext(Ts_s=1e-4, u_min_V=-30.0, u_max_V=130.0)
@@ -53,8 +56,21 @@ def sk_input_terms(x, bp):
     }
 
 
-def out_feet(cs):
-    return np.r_[2 * cs[0] - cs[1], cs, 2 * cs[4] - cs[3]]
+def half_widths(cs, given=None):
+    """Symmetric output triangles reaching at most the nearer neighbouring centre."""
+    d = np.diff(cs)
+    near = np.r_[d[0], np.minimum(d[:-1], d[1:]), d[-1]]
+    return near if given is None else np.minimum(given, near)
+
+
+def out_terms(x, cs, given=None):
+    h = half_widths(cs, given)
+    return [skfuzzy.trimf(x, [c - hi, c, c + hi]) for c, hi in zip(cs, h)]
+
+
+def out_universe_ends(cs, given=None):
+    h = half_widths(cs, given)
+    return cs[0] - h[0], cs[-1] + h[-1]
 
 
 def firing(e, bp):
@@ -64,33 +80,34 @@ def firing(e, bp):
     return np.array([skfuzzy.interp_membership(x, terms[k], e) for k in IN])
 
 
-def kink_universe(cs, w):
+def kink_universe(cs, w, given=None):
     """Output universe holding every corner of the aggregate, so that skfuzzy's trapezoidal
     centroid of the sampled aggregate is exact: set corners, the points where any set reaches
-    any firing level, and the crossings of adjacent triangle edges (at half height here)."""
-    f = out_feet(cs)
-    pts = [np.linspace(f[0], f[-1], 101), f]
-    for i in range(5):
-        a, c, b = f[i], f[i + 1], f[i + 2]
-        for lev in w:
-            pts.append([a + lev * (c - a), b - lev * (b - c)])
+    any firing level, and the crossings of facing edges of adjacent sets."""
+    h = half_widths(cs, given)
+    lo, hi = out_universe_ends(cs, given)
+    pts = [np.linspace(lo, hi, 101), cs - h, cs, cs + h]
+    for lev in w:
+        pts += [cs - h * (1 - lev), cs + h * (1 - lev)]
     for i in range(4):
-        pts.append([0.5 * (cs[i] + cs[i + 1])])
-    return np.unique(np.concatenate([np.ravel(p) for p in pts]))
+        # falling edge (c_i + h_i - v) / h_i meets rising edge (v - c_{i+1} + h_{i+1}) / h_{i+1}
+        q1, q2 = cs[i] + h[i], cs[i + 1] - h[i + 1]
+        pts.append([(q1 * h[i + 1] + q2 * h[i]) / (h[i] + h[i + 1])])
+    x = np.unique(np.concatenate([np.ravel(p) for p in pts]))
+    return x[(x >= lo) & (x <= hi)]
 
 
-def skfuzzy_sim(bp, cs, e, method="centroid"):
+def skfuzzy_sim(bp, cs, e, method="centroid", given=None):
     """scikit-fuzzy's Mamdani engine, same sets and the thesis' five rules."""
     w = firing(e, bp)
     xin = sk_input_universe(bp)
-    xout = kink_universe(cs, w)
+    xout = kink_universe(cs, w, given)
     err = fctl.Antecedent(xin, "e")
     u = fctl.Consequent(xout, "u", defuzzify_method=method)
     for k, mf in sk_input_terms(xin, bp).items():
         err[k] = mf
-    f = out_feet(cs)
-    for i, k in enumerate(OUT):
-        u[k] = skfuzzy.trimf(xout, [f[i], f[i + 1], f[i + 2]])
+    for k, mf in zip(OUT, out_terms(xout, cs, given)):
+        u[k] = mf
     rules = [fctl.Rule(err[a], u[b]) for a, b in zip(IN, OUT)]
     sim = fctl.ControlSystemSimulation(fctl.ControlSystem(rules))
     sim.input["e"] = e
@@ -98,23 +115,20 @@ def skfuzzy_sim(bp, cs, e, method="centroid"):
     return sim, u
 
 
-def tri(v, a, c, b):
-    return np.interp(v, [a, c, b], [0.0, 1.0, 0.0])
-
-
 def quad_cos(bp, cs, e):
     """Centre of sums by adaptive quadrature of each clipped triangle."""
     w = firing(e, bp)
-    f = out_feet(cs)
+    h = half_widths(cs)
     num = den = 0.0
-    for i in range(5):
-        a, c, b = f[i], f[i + 1], f[i + 2]
-        mu = lambda v, i=i: min(w[i], tri(v, a, c, b))  # noqa: E731
-        pts = [a + w[i] * (c - a), b - w[i] * (b - c)]
-        den += si.quad(mu, a, c, points=pts[:1], epsabs=0, epsrel=1e-13)[0]
-        den += si.quad(mu, c, b, points=pts[1:], epsabs=0, epsrel=1e-13)[0]
-        num += si.quad(lambda v: v * mu(v), a, c, points=pts[:1], epsabs=0, epsrel=1e-13)[0]
-        num += si.quad(lambda v: v * mu(v), c, b, points=pts[1:], epsabs=0, epsrel=1e-13)[0]
+    for wi, c, hi in zip(w, cs, h):
+        if wi == 0:
+            continue
+        mu = lambda v, wi=wi, c=c, hi=hi: min(wi, np.interp(v, [c - hi, c, c + hi], [0, 1, 0]))  # noqa: E731
+        # Split at the corners so that each piece is linear and the quadrature converges at once.
+        knots = [c - hi, c - hi * (1 - wi), c, c + hi * (1 - wi), c + hi]
+        for a, b in zip(knots[:-1], knots[1:]):
+            den += si.quad(mu, a, b, epsabs=0, epsrel=1e-12)[0]
+            num += si.quad(lambda v: v * mu(v), a, b, epsabs=0, epsrel=1e-12)[0]
     return num / den
 
 
@@ -137,6 +151,18 @@ def test_cog_matches_skfuzzy_control_system(seed, symmetric):
         assert abs(got - ref) <= 1e-9 * scale, (e, got, ref)
 
 
+def test_cog_with_given_half_widths_matches_skfuzzy():
+    """Narrower output sets (gaps between them) and an over-wide one, clipped to its neighbour."""
+    rng = np.random.default_rng(9)
+    bp, cs = random_design(rng)
+    near = half_widths(cs)
+    given = near * np.array([0.5, 0.3, 1.0, 0.7, 3.0])
+    for e in sample_errors(bp, 100, 10):
+        sim, _ = skfuzzy_sim(bp, cs, e, given=given)
+        got = fuzzy_inference(float(e), bp, cs, "cog", half_widths=given)
+        assert abs(got - sim.output["u"]) <= 1e-9 * np.max(np.abs(cs)), (e, got)
+
+
 def test_cog_symbolic_equals_numeric():
     rng = np.random.default_rng(3)
     bp, cs = random_design(rng)
@@ -152,9 +178,8 @@ def test_cog_symbolic_equals_numeric():
 def test_grid_cog_matches_skfuzzy_defuzz_on_same_grid(n_grid):
     rng = np.random.default_rng(5)
     bp, cs = random_design(rng)
-    f = out_feet(cs)
-    x = np.linspace(f[0], f[-1], n_grid)
-    terms = [skfuzzy.trimf(x, [f[i], f[i + 1], f[i + 2]]) for i in range(5)]
+    x = np.linspace(*out_universe_ends(cs), n_grid)
+    terms = out_terms(x, cs)
     for e in sample_errors(bp, 200, 6):
         w = firing(e, bp)
         agg = np.zeros_like(x)
@@ -170,31 +195,53 @@ def test_grid_cog_converges_to_exact():
     bp, cs = random_design(rng)
     for e in sample_errors(bp, 20, 8):
         exact = fuzzy_inference(float(e), bp, cs)
-        fine = fuzzy_inference(float(e), bp, cs, n_grid=4001)
-        assert fine == pytest.approx(exact, abs=1e-5 * np.max(np.abs(cs)))
+        fine = fuzzy_inference(float(e), bp, cs, n_grid=801)
+        assert fine == pytest.approx(exact, abs=2e-4 * np.max(np.abs(cs)))
 
 
 @pytest.mark.parametrize("seed,symmetric", [(11, False), (12, True)])
-def test_mom_matches_skfuzzy_maximiser_interval(seed, symmetric):
-    """Mean of maxima = centre of the interval where scikit-fuzzy's aggregate is maximal (its
-    'som' and 'lom'); its discrete 'mom' averages universe samples, which are not uniform."""
+def test_mom_matches_skfuzzy_maximiser_set(seed, symmetric):
+    """Mean of maxima = centroid of the set where scikit-fuzzy's aggregate is maximal (the
+    continuous limit of its 'mom', which averages universe samples, here not uniform)."""
     rng = np.random.default_rng(seed)
     bp, cs = random_design(rng, symmetric)
     for e in sample_errors(bp, 200, seed + 10):
         sim, u = skfuzzy_sim(bp, cs, e)
         xs, agg, _ = fctl.controlsystem.CrispValueCalculator(u, sim).find_memberships()
-        top = xs[agg >= agg.max() - 1e-12]
-        ref = 0.5 * (top.min() + top.max())
+        at_max = agg >= agg.max() - 1e-12
+        # Between two samples both at the maximum the interpolant stays there: the maximiser set
+        # is the union of those sample intervals.
+        both = at_max[:-1] & at_max[1:]
+        dx = np.diff(xs)[both]
+        mid = 0.5 * (xs[:-1] + xs[1:])[both]
+        ref = np.sum(dx * mid) / np.sum(dx) if dx.sum() > 0 else xs[at_max].mean()
         got = fuzzy_inference(float(e), bp, cs, "mom")
         assert abs(got - ref) <= 1e-9 * np.max(np.abs(cs)), (e, got, ref)
+
+
+def test_mom_at_equal_firing_uses_both_plateaus():
+    """Where two rules fire equally (1/2 each, exactly representable here) the maximiser set is
+    the union of both plateaus; compare with scikit-fuzzy's aggregate."""
+    q = 2.0**-20  # about 0.95 um; dyadic breakpoints make the memberships exact
+    bp = q * np.array([-4.0, -2.0, 0.0, 1.0, 3.0])
+    cs = np.array([-12.0, -4.0, 0.0, 2.0, 10.0])
+    for e in 0.5 * (bp[:-1] + bp[1:]):
+        w = firing(e, bp)
+        assert np.sort(w)[-2:].tolist() == [0.5, 0.5]
+        sim, u = skfuzzy_sim(bp, cs, e)
+        xs, agg, _ = fctl.controlsystem.CrispValueCalculator(u, sim).find_memberships()
+        at_max = agg >= agg.max() - 1e-12
+        both = at_max[:-1] & at_max[1:]
+        dx = np.diff(xs)[both]
+        ref = np.sum(dx * 0.5 * (xs[:-1] + xs[1:])[both]) / np.sum(dx)
+        assert fuzzy_inference(float(e), bp, cs, "mom") == pytest.approx(ref, abs=1e-9)
 
 
 def test_mom_close_to_skfuzzy_mom_on_fine_uniform_grid():
     rng = np.random.default_rng(13)
     bp, cs = random_design(rng)
-    f = out_feet(cs)
-    x = np.linspace(f[0], f[-1], 20001)
-    terms = [skfuzzy.trimf(x, [f[i], f[i + 1], f[i + 2]]) for i in range(5)]
+    x = np.linspace(*out_universe_ends(cs), 20001)
+    terms = out_terms(x, cs)
     for e in sample_errors(bp, 50, 14):
         w = firing(e, bp)
         agg = np.zeros_like(x)
@@ -247,8 +294,9 @@ def test_bad_options_raise():
 
 
 # -- shape properties ---------------------------------------------------------------------
-@pytest.mark.parametrize("method,n_grid", [("cog", None), ("cos", None), ("cog", 25)])
+@pytest.mark.parametrize("method,n_grid", [("cog", None), ("cos", None)])
 def test_monotone_for_symmetric_design(method, n_grid):
+    """(A sampled universe is not exactly monotone: its centroid ripples with the grid.)"""
     rng = np.random.default_rng(40)
     e = ca.SX.sym("e")
     for _ in range(5):

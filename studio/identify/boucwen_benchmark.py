@@ -1,0 +1,887 @@
+"""The hysteretic benchmark with a dynamic nonlinearity (Noel and Schoukens 2016).
+
+The benchmark system is a Bouc-Wen oscillator driven by a force ``u`` (N), with displacement
+``y`` (m):
+
+    ``m y'' + c y' + k y + z = u``,
+    ``z' = alpha y' - beta (gamma |y'| |z|^(nu - 1) z + delta y' |z|^nu)``,
+
+which is the studio's :class:`~studio.models.plant.Plant` with input gain ``T = 1`` and the
+``bouc-wen-x`` hysteresis (:class:`~studio.models.hysteresis.BoucWenDisplacement`).  This module
+loads the benchmark file, reconstructs the band-limited input between the 750 Hz samples,
+simulates the model with exact CasADi sensitivities, and identifies its parameters by
+output-error least squares.
+
+Identifiability
+---------------
+Scaling ``z`` by a factor ``s`` maps ``(alpha, beta, gamma, delta)`` to ``(s alpha, beta / s^nu,
+gamma, delta)``, but ``z`` enters the mechanical equation unscaled, so ``alpha`` *is* identifiable;
+what is not is the split of ``beta`` against ``gamma`` and ``delta``: only the products
+``beta gamma`` and ``beta delta`` enter the equations.  The fit therefore fixes ``beta = 1``
+(a normalisation, not an estimate) and reports ``gamma`` and ``delta`` equal to the identifiable
+products ``beta gamma`` and ``beta delta`` (unit N^(1-nu)/m); the standard error of ``beta`` is
+reported as None.  To compare with the benchmark's documented values divide by any chosen
+``beta``.
+
+Input reconstruction
+--------------------
+The data were sampled at 750 Hz from a much finer simulation.  A simulation that holds or
+linearly interpolates the input between samples feeds the model a different force from the one
+that produced the data, and the error is large compared with the benchmark's best published
+results.  The training and multisine test inputs are periodic and band-limited (5-150 Hz), so the
+inter-sample values follow exactly from the FFT of one period (zero-padding the spectrum by an
+integer factor).  The sine sweep is not periodic; see :func:`fine_input` for its options.
+
+Units: SI throughout (N, m, s, kg, N s/m, N/m).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from studio.errors import DataError, SolverError, StudioError
+from studio.models.hysteresis import BoucWenDisplacement
+from studio.models.plant import LinearParams, Plant
+
+__all__ = [
+    "FS_HZ", "PERIOD_SAMPLES", "N_TRAIN_PERIODS", "DATA_ENV_VAR", "PARAM_NAMES",
+    "PUBLISHED_RMS_M", "INTERPOLATIONS", "BenchmarkData", "default_data_path", "load_benchmark",
+    "fft_interpolate_periodic", "fine_input", "fit_chirp", "BoucWenSimulator", "BoucWenFit",
+    "linear_start", "generic_start", "fit_boucwen", "simulate_test_sets", "run_benchmark",
+]
+
+#: Sampling rate of the benchmark data, Hz.
+FS_HZ = 750.0
+#: Samples in one period of the training and test multisines.
+PERIOD_SAMPLES = 8192
+#: Periods in the training record.
+N_TRAIN_PERIODS = 5
+#: Environment variable that overrides the location of ``bouc-wen.mat``.
+DATA_ENV_VAR = "STUDIO_BOUCWEN_MAT"
+#: The benchmark's parameter names, in the order of a parameter vector (SI units: kg, N s/m, N/m,
+#: N/m, then ``beta``, ``gamma``, ``delta`` in N^(1-nu)/m as products, ``nu`` dimensionless).
+PARAM_NAMES = ("m", "c", "k", "alpha", "beta", "gamma", "delta", "nu")
+#: Published simulation RMS errors on the multisine test set, m (see the data README).
+PUBLISHED_RMS_M = {"pnlss_34": 5.4e-5, "pnlss_217": 1.2e-5, "ss_nn_best": 8.9e-6,
+                   "polynomial_nlss": 1.3e-5, "best_reported": 7.5e-6}
+#: Ways of reconstructing the input between samples (see :func:`fine_input`).
+INTERPOLATIONS = ("fft", "linear", "zoh", "cubic", "chirp")
+
+# Position of the benchmark parameters in the plant's vector [M, D, K, T, alpha, beta, gamma,
+# delta, nu]; T (the force gain) is fixed at 1 because the input is already a force.
+_PLANT_INDEX = (0, 1, 2, 4, 5, 6, 7, 8)
+# beta is a normalisation (see the module notes), everything else is estimated.
+_FREE_DEFAULT = ("m", "c", "k", "alpha", "gamma", "delta", "nu")
+# The hysteretic state starts at a tiny non-zero force instead of 0: d|z|^nu/dnu = |z|^nu ln|z|
+# is 0 * (-inf) = NaN at z = 0, and the NaN would propagate through every later sensitivity.
+# 1e-12 N changes the displacement by about 1e-17 m.
+_Z0_N = 1e-12
+
+
+# -- data -----------------------------------------------------------------------------------
+
+def _repo_root() -> Path:
+    return Path(__file__).resolve().parents[2]
+
+
+def default_data_path() -> Path:
+    """Where ``bouc-wen.mat`` is looked for.
+
+    Returns
+    -------
+    pathlib.Path
+        ``$STUDIO_BOUCWEN_MAT`` if set, else ``../shared/data/boucwen_benchmark/bouc-wen.mat``
+        relative to the repository root.
+    """
+    env = os.environ.get(DATA_ENV_VAR)
+    if env:
+        return Path(env)
+    return _repo_root().parent / "shared" / "data" / "boucwen_benchmark" / "bouc-wen.mat"
+
+
+@dataclass(frozen=True, eq=False)
+class BenchmarkData:
+    """The benchmark's training record and its two official test signals (read-only arrays).
+
+    Attributes
+    ----------
+    u_train_N, y_train_m : numpy.ndarray, shape (40960,)
+        Training force (N) and noisy displacement (m): five periods of a multisine.
+    u_multisine_N, y_multisine_m : numpy.ndarray, shape (8192,)
+        Multisine test set: one steady-state period (noise-free output).
+    u_sinesweep_N, y_sinesweep_m : numpy.ndarray, shape (153000,)
+        Sine-sweep test set, from rest (noise-free output).
+    fs_Hz : float
+        Sampling rate, Hz.
+    path : pathlib.Path or None
+        The file the data were read from.
+    """
+
+    u_train_N: np.ndarray
+    y_train_m: np.ndarray
+    u_multisine_N: np.ndarray
+    y_multisine_m: np.ndarray
+    u_sinesweep_N: np.ndarray
+    y_sinesweep_m: np.ndarray
+    fs_Hz: float = FS_HZ
+    path: Path | None = None
+
+    def __post_init__(self):
+        for name in ("u_train_N", "y_train_m", "u_multisine_N", "y_multisine_m",
+                     "u_sinesweep_N", "y_sinesweep_m"):
+            arr = np.array(getattr(self, name), dtype=float).ravel()
+            arr.setflags(write=False)
+            object.__setattr__(self, name, arr)
+
+    @property
+    def Ts_s(self) -> float:
+        """Sampling period, s."""
+        return 1.0 / self.fs_Hz
+
+    def train_record(self):
+        """The training set as a :class:`~studio.identify.data.Record` (``u_N``, ``x_m``)."""
+        from studio.identify.data import Record
+
+        t = np.arange(self.u_train_N.size) * self.Ts_s
+        return Record(t_s=t, u=self.u_train_N, x_m=self.y_train_m, input_name="u_N",
+                      input_unit="N", path=self.path)
+
+
+def load_benchmark(path=None) -> BenchmarkData:
+    """Read and check ``bouc-wen.mat``.
+
+    Parameters
+    ----------
+    path : str or os.PathLike, optional
+        The MATLAB file; default :func:`default_data_path`.
+
+    Returns
+    -------
+    BenchmarkData
+
+    Raises
+    ------
+    DataError
+        The file is missing or unreadable, a variable is missing, or a shape differs from the
+        benchmark's (training 40960 samples, multisine test 8192, sine sweep 153000), or the
+        training input is not five identical periods.
+    """
+    import scipy.io
+
+    p = Path(path) if path is not None else default_data_path()
+    where = str(p)
+    if not p.is_file():
+        raise DataError(f"benchmark file not found; download bouc-wen.mat or set {DATA_ENV_VAR}",
+                        where=where)
+    try:
+        mat = scipy.io.loadmat(p)
+    except Exception as exc:  # scipy raises several types for a corrupt file
+        raise DataError(f"cannot read the MATLAB file ({exc})", where=where) from None
+    expected = {"u": 5 * PERIOD_SAMPLES, "y": 5 * PERIOD_SAMPLES,
+                "uval_multisine": PERIOD_SAMPLES, "yval_multisine": PERIOD_SAMPLES,
+                "uval_sinesweep": 153000, "yval_sinesweep": 153000}
+    arrays = {}
+    for key, n in expected.items():
+        if key not in mat:
+            raise DataError(f"variable '{key}' missing; is this the Bouc-Wen benchmark file?",
+                            where=where)
+        a = np.asarray(mat[key], dtype=float)
+        if a.size != n or a.ndim != 2 or 1 not in a.shape:
+            raise DataError(f"variable '{key}' has shape {a.shape}, expected {n} samples as a "
+                            "row or column", where=where)
+        if not np.all(np.isfinite(a)):
+            raise DataError(f"variable '{key}' holds NaN or inf", where=where)
+        arrays[key] = a.ravel()
+    u = arrays["u"].reshape(N_TRAIN_PERIODS, PERIOD_SAMPLES)
+    if np.max(np.abs(u - u[0])) > 1e-9 * np.max(np.abs(u)):
+        raise DataError("training input 'u' is not five identical periods of 8192 samples",
+                        where=where)
+    return BenchmarkData(arrays["u"], arrays["y"], arrays["uval_multisine"],
+                         arrays["yval_multisine"], arrays["uval_sinesweep"],
+                         arrays["yval_sinesweep"], FS_HZ, p)
+
+
+# -- input reconstruction between samples ---------------------------------------------------
+
+def fft_interpolate_periodic(u, factor: int) -> np.ndarray:
+    """Band-limited interpolation of one period of a periodic signal by an integer factor.
+
+    Parameters
+    ----------
+    u : array_like, shape (N,)
+        One period of the signal, sampled uniformly (any unit).
+    factor : int
+        Interpolation factor ``L >= 1``.
+
+    Returns
+    -------
+    numpy.ndarray, shape (N * L,)
+        The signal at ``t_k = k Ts / L``; every ``L``-th value equals ``u`` to rounding.
+
+    Notes
+    -----
+    Zero-padding the spectrum is exact for a periodic signal without content at or above the
+    Nyquist frequency (the benchmark multisines stop at 150 Hz of 375 Hz).  A Nyquist bin, if
+    present, is split evenly between +-fs/2 so the result stays real and passes through the
+    samples.
+    """
+    u = np.asarray(u, dtype=float).ravel()
+    L = int(factor)
+    if L < 1:
+        raise StudioError(f"interpolation factor must be >= 1, got {factor}")
+    if L == 1:
+        return u.copy()
+    n = u.size
+    spec = np.fft.rfft(u)
+    padded = np.zeros(n * L // 2 + 1, dtype=complex)
+    padded[:spec.size] = spec
+    if n % 2 == 0:
+        padded[n // 2] *= 0.5
+    return np.fft.irfft(padded, n * L) * L
+
+
+def fit_chirp(u, fs_Hz: float = FS_HZ):
+    """Fit ``A sin(2 pi (f0 t + r t^2 / 2) + phi)`` (a linear sweep) to a sampled signal.
+
+    Parameters
+    ----------
+    u : array_like
+        Samples, starting at ``t = 0``.
+    fs_Hz : float
+        Sampling rate, Hz.
+
+    Returns
+    -------
+    (callable, float)
+        ``u(t_s)`` of the fitted sweep, and the largest residual at the samples (unit of ``u``).
+        A residual at rounding level shows the samples are an exact linear sweep, so the fitted
+        function is an exact reconstruction between them.
+    """
+    from scipy.optimize import least_squares
+
+    u = np.asarray(u, dtype=float).ravel()
+    t = np.arange(u.size) / fs_Hz
+    amp0 = float(np.max(np.abs(u)))
+    # Instantaneous frequency from the analytic signal, away from its edge effects, gives the
+    # start (f0, r) for the phase fit.
+    from scipy.signal import hilbert
+
+    phase = np.unwrap(np.angle(hilbert(u)))
+    inst = np.gradient(phase, t) / (2 * np.pi)
+    keep = slice(u.size // 10, u.size - u.size // 10)
+    r0, f00 = np.polyfit(t[keep], inst[keep], 1)
+    phi0 = float(np.angle(np.exp(1j * (phase[keep][0] - 2 * np.pi * (f00 * t[keep][0]
+                                                                  + 0.5 * r0 * t[keep][0] ** 2)))))
+
+    def res(q, n):
+        a, f0, r, phi = q
+        return a * np.sin(2 * np.pi * (f0 * t[:n] + 0.5 * r * t[:n] ** 2) + phi) - u[:n]
+
+    q = np.array([amp0, f00, r0, phi0])
+    # Grow the window so that the phase is never more than a fraction of a cycle off.
+    n = min(u.size, 2000)
+    while True:
+        q = least_squares(res, q, args=(n,), x_scale=[amp0, 1.0, 1e-2, 1.0], xtol=1e-15,
+                          ftol=1e-15, gtol=1e-15).x
+        if n == u.size:
+            break
+        n = min(u.size, 4 * n)
+    a, f0, r, phi = (float(v) for v in q)
+    err = float(np.max(np.abs(res(q, u.size))))
+
+    def sweep(t_s):
+        t_s = np.asarray(t_s, dtype=float)
+        return a * np.sin(2 * np.pi * (f0 * t_s + 0.5 * r * t_s ** 2) + phi)
+
+    return sweep, err
+
+
+def fine_input(u, factor: int, method: str = "fft", periodic: bool = True,
+               fs_Hz: float = FS_HZ) -> np.ndarray:
+    """The input on a grid ``L`` times finer than the samples.
+
+    Parameters
+    ----------
+    u : array_like, shape (N,)
+        Input samples, N (one period if ``periodic``).
+    factor : int
+        Points per sample ``L``; the simulator's input is piecewise linear between them.
+    method : {"fft", "linear", "zoh", "cubic", "chirp"}
+        ``fft``: band-limited; exact for a periodic signal; for a non-periodic record the signal
+        is first extended to a smooth periodic one (see Notes).  ``linear``: the input linear
+        between samples (first-order hold).  ``zoh``: held constant over each sample.
+        ``cubic``: not-a-knot cubic spline through the samples.  ``chirp``: a linear sine sweep
+        fitted to the samples (:func:`fit_chirp`); refused unless it reproduces them to 1e-6 of
+        the amplitude.
+    periodic : bool
+        ``u`` is one period of a periodic signal (the grid then wraps around).
+    fs_Hz : float
+        Sampling rate, Hz.
+
+    Returns
+    -------
+    numpy.ndarray, shape (N * L + 1,)
+        Values at ``t = j Ts / L``, ``j = 0 .. N L``; with ``zoh`` the last point of each sample
+        repeats its first, which the simulator reads as a held value (the next sample starts a
+        new hold).  For ``periodic`` the last point equals the first.
+
+    Notes
+    -----
+    For a non-periodic ``fft`` the record is extended by 2048 samples that blend, with a
+    raised-cosine weight, a linear-prediction continuation of its end into a backward
+    continuation of its start, so the extended record is periodic and smooth; the spectrum is then
+    zero-padded.  The blend only touches the padding, which is discarded.  On the benchmark's
+    sine sweep this reproduces the exact sweep between samples to about 3e-6 N (of 40 N).
+    """
+    u = np.asarray(u, dtype=float).ravel()
+    L = int(factor)
+    n = u.size
+    if method == "zoh":
+        if periodic:
+            fine = np.repeat(u, L)
+            return np.concatenate([fine, fine[:1]])
+        return np.concatenate([np.repeat(u, L), u[-1:]])
+    if method == "linear":
+        t = np.arange(n + 1) if periodic else np.arange(n)
+        vals = np.concatenate([u, u[:1]]) if periodic else u
+        tf = np.arange(n * L + 1) / L
+        if not periodic:
+            tf = np.minimum(tf, n - 1)
+        return np.interp(tf, t, vals)
+    if method == "cubic":
+        from scipy.interpolate import CubicSpline
+
+        if periodic:
+            cs = CubicSpline(np.arange(n + 1), np.concatenate([u, u[:1]]), bc_type="periodic")
+        else:
+            cs = CubicSpline(np.arange(n), u)
+        return cs(np.minimum(np.arange(n * L + 1) / L, n if periodic else n - 1))
+    if method == "chirp":
+        sweep, err = fit_chirp(u, fs_Hz)
+        if err > 1e-6 * np.max(np.abs(u)):
+            raise StudioError(f"input is not a linear sine sweep (fit residual {err:.3g}); use "
+                              "method 'fft'")
+        return sweep(np.arange(n * L + 1) / (L * fs_Hz))
+    if method != "fft":
+        raise StudioError(f"unknown interpolation {method!r}; choose one of {list(INTERPOLATIONS)}")
+    if periodic:
+        fine = fft_interpolate_periodic(u, L)
+        return np.concatenate([fine, fine[:1]])
+    npad = 2048
+    fwd = _ar_extend(u, npad)
+    bwd = _ar_extend(u[::-1], npad)[::-1]  # bwd[-j] continues u to j samples before u[0]
+    k = np.arange(npad)
+    w = 0.5 * (1 + np.cos(np.pi * (k + 0.5) / npad))  # 1 -> 0 across the padding, smoothly
+    ext = np.concatenate([u, w * fwd + (1 - w) * bwd])
+    return fft_interpolate_periodic(ext, L)[:n * L + 1]
+
+
+def _ar_extend(x: np.ndarray, n_ext: int, order: int = 16, fit_len: int = 2048) -> np.ndarray:
+    """Continue ``x`` by ``n_ext`` samples with a least-squares linear predictor.
+
+    A band-limited signal is predictable from its recent past, so the continuation joins the
+    record smoothly in every derivative (an odd reflection only matches value and slope, and the
+    curvature jump would ring through the FFT interpolation back into the data).
+    """
+    seg = x[-min(fit_len, x.size):]
+    A = np.stack([seg[order - i - 1:seg.size - i - 1] for i in range(order)], axis=1)
+    a = np.linalg.lstsq(A, seg[order:], rcond=None)[0]
+    buf = list(x[-order:][::-1])  # most recent first
+    out = np.empty(n_ext)
+    for j in range(n_ext):
+        v = float(np.dot(a, buf[:order]))
+        out[j] = v
+        buf.insert(0, v)
+    return out
+
+
+def _columns(fine: np.ndarray, L: int, start: int, count: int, periodic_len: int | None):
+    """Matrix (L + 1, count) of fine-grid inputs, column j for sample ``start + j``."""
+    idx = (start + np.arange(count))[None, :] * L + np.arange(L + 1)[:, None]
+    if periodic_len is not None:
+        idx = idx % (periodic_len * L)
+    return fine[idx]
+
+
+# -- simulation ----------------------------------------------------------------------------
+
+def _plant_vector(params) -> np.ndarray:
+    vec = np.ones(9)
+    vec[list(_PLANT_INDEX)] = [float(params[k]) for k in PARAM_NAMES]
+    return vec
+
+
+def _template_plant() -> Plant:
+    # The values are placeholders: the CasADi functions take the parameter vector symbolically.
+    hyst = BoucWenDisplacement({"alpha_N_per_m": 1.0, "beta": 1.0, "gamma": 0.0, "delta": 0.0,
+                                "nu": 1.0})
+    return Plant(LinearParams(1.0, 1.0, 1.0, 1.0), hyst)
+
+
+class BoucWenSimulator:
+    """Sample-rate simulation of the benchmark model, with exact parameter sensitivities.
+
+    One sample of the output is ``factor`` fourth-order Runge-Kutta intervals of the plant's own
+    ``step`` function (:meth:`studio.models.plant.Plant.functions`), each with ``substeps``
+    sub-steps and the input linear between consecutive fine-grid points.  The sample function is
+    repeated with ``mapaccum`` over chunks of samples, so a whole record is one CasADi call per
+    chunk; the sensitivity version integrates ``dz/dtheta`` alongside the state
+    (``S+ = (d step/dz) S + d step/dtheta``), i.e. the exact derivative of the discrete
+    simulation.
+
+    Parameters
+    ----------
+    factor : int
+        Fine points per sample ``L`` (the input grid of :func:`fine_input`).
+    substeps : int
+        RK4 sub-steps per fine interval.
+    free : sequence of str
+        Parameters whose sensitivities are computed (names from :data:`PARAM_NAMES`).
+    fs_Hz : float
+        Sample rate, Hz.
+    jit : bool
+        Compile the chunk functions to C with the system compiler (about 7x faster); falls back
+        to CasADi's virtual machine, with a warning, if compilation fails.
+    chunk : int
+        Samples per ``mapaccum`` call.
+    """
+
+    def __init__(self, factor: int = 10, substeps: int = 1, free=_FREE_DEFAULT,
+                 fs_Hz: float = FS_HZ, jit: bool = True, chunk: int = 1024):
+        self.factor = int(factor)
+        self.substeps = int(substeps)
+        if self.factor < 1 or self.substeps < 1:
+            raise StudioError("factor and substeps must be >= 1")
+        unknown = [f for f in free if f not in PARAM_NAMES]
+        if unknown:
+            raise StudioError(f"unknown parameter(s) {unknown}; choose from {list(PARAM_NAMES)}")
+        self.free = tuple(free)
+        self.fs_Hz = float(fs_Hz)
+        self.jit = bool(jit)
+        self.chunk = int(chunk)
+        self._funcs = {}
+        self.compiled = None
+
+    @property
+    def Ts_s(self) -> float:
+        return 1.0 / self.fs_Hz
+
+    def _function(self, sens: bool):
+        if sens in self._funcs:
+            return self._funcs[sens]
+        L, nf = self.factor, len(self.free)
+        step = _template_plant().functions(self.Ts_s / L, self.substeps)["step"]
+        z = ca.SX.sym("z", 3)
+        u0 = ca.SX.sym("u0")
+        u1 = ca.SX.sym("u1")
+        p = ca.SX.sym("p", 9)
+        zn = step(z, u0, u1, p)
+        if sens:
+            S = ca.SX.sym("S", 3, nf)
+            cols = [_PLANT_INDEX[PARAM_NAMES.index(f)] for f in self.free]
+            # Explicit Jacobians beat forward-mode directional derivatives here (about 1600
+            # against 3100 instructions per fine step for seven parameters).
+            jp = ca.jacobian(zn, p)[:, cols]
+            fine = ca.Function("bw_fine_sens", [ca.vertcat(z, ca.vec(S)), u0, u1, p],
+                               [ca.vertcat(zn, ca.vec(ca.jacobian(zn, z) @ S + jp))])
+            nx = 3 + 3 * nf
+        else:
+            fine = ca.Function("bw_fine", [z, u0, u1, p], [zn])
+            nx = 3
+        xs = ca.MX.sym("x", nx)
+        us = ca.MX.sym("u", L + 1)
+        ps = ca.MX.sym("p", 9)
+        xk = xs
+        for j in range(L):
+            xk = fine(xk, us[j], us[j + 1], ps)
+        sample = ca.Function("bw_sample", [xs, us, ps], [xk])
+        acc = sample.mapaccum("bw_acc", self.chunk)
+        ins = [ca.MX.sym("x0", nx), ca.MX.sym("U", L + 1, self.chunk), ca.MX.sym("P", 9)]
+        name = "bw_chunk_sens" if sens else "bw_chunk"
+        fun = None
+        if self.jit:
+            try:
+                fun = ca.Function(name, ins, [acc(*ins)],
+                                  {"jit": True, "compiler": "shell",
+                                   "jit_options": {"flags": ["-O2"], "verbose": False}})
+                fun(*[np.zeros(a.shape) for a in ins])
+                self.compiled = True
+            except Exception as exc:  # no compiler, or it failed: the VM gives the same numbers
+                warnings.warn(f"C compilation of the benchmark simulator failed ({exc}); using "
+                              "CasADi's virtual machine (slower)", RuntimeWarning, stacklevel=3)
+                fun = None
+        if fun is None:
+            fun = ca.Function(name, ins, [acc(*ins)])
+            self.compiled = False
+        self._funcs[sens] = (fun, nx)
+        return self._funcs[sens]
+
+    def _run(self, cols: np.ndarray, params, sens: bool, x0=None) -> np.ndarray:
+        fun, nx = self._function(sens)
+        cols = np.asarray(cols, dtype=float)
+        if cols.ndim != 2 or cols.shape[0] != self.factor + 1:
+            raise StudioError(f"input columns must have {self.factor + 1} rows (factor + 1), "
+                              f"got shape {cols.shape}; build them with sample_columns")
+        n = cols.shape[1]
+        p = _plant_vector(params)
+        x = np.zeros(nx)
+        if x0 is not None:
+            x[:3] = np.asarray(x0, dtype=float).ravel()
+        if x[2] == 0.0:
+            x[2] = _Z0_N
+        out = np.empty((nx, n + 1))
+        out[:, 0] = x
+        C = self.chunk
+        for s in range(0, n, C):
+            blk = cols[:, s:s + C]
+            m = blk.shape[1]
+            if m < C:  # the padded tail is simulated and thrown away
+                blk = np.concatenate([blk, np.repeat(blk[:, -1:], C - m, axis=1)], axis=1)
+            res = np.asarray(fun(x, blk, p))
+            out[:, s + 1:s + 1 + m] = res[:, :m]
+            x = res[:, m - 1]
+        if not sens:
+            return out
+        # Row 3 + 3 j of the state is d y / d theta_j (vec() stacks the columns of S).
+        return np.concatenate([out[:1], out[3::3]], axis=0)
+
+    def simulate(self, cols: np.ndarray, params, x0=None, states: bool = False) -> np.ndarray:
+        """Displacement at the samples.
+
+        Parameters
+        ----------
+        cols : numpy.ndarray, shape (L + 1, N)
+            Fine-grid input per sample (column ``k``: the input from sample ``k`` to ``k + 1``),
+            N; see :func:`sample_columns`.
+        params : dict
+            The eight benchmark parameters (:data:`PARAM_NAMES`), SI.
+        x0 : array_like, optional
+            Initial ``[y_m, v_m_per_s, z_N]``; default rest.
+        states : bool
+            Return all three states instead of the displacement.
+
+        Returns
+        -------
+        numpy.ndarray, shape (N,) or (3, N)
+            ``y`` in m at samples ``0 .. N-1`` (sample 0 is the initial state).
+        """
+        out = self._run(cols, params, False, x0)[:, :-1]
+        return out if states else out[0]
+
+    def sensitivities(self, cols: np.ndarray, params, x0=None):
+        """Displacement and its exact derivative with respect to the free parameters.
+
+        Returns
+        -------
+        (numpy.ndarray, numpy.ndarray)
+            ``y`` (N,) in m and ``dy/dtheta`` (N, n_free) in m per unit of each parameter, in the
+            order of :attr:`free`.
+        """
+        out = self._run(cols, params, True, x0)[:, :-1]
+        return out[0], out[1:].T
+
+
+def sample_columns(fine: np.ndarray, factor: int, start: int = 0, count: int | None = None,
+                   period: int | None = None) -> np.ndarray:
+    """Cut a fine-grid input into the per-sample columns :class:`BoucWenSimulator` takes.
+
+    Parameters
+    ----------
+    fine : numpy.ndarray
+        Output of :func:`fine_input`.
+    factor : int
+        Its points per sample.
+    start : int
+        First sample.
+    count : int, optional
+        Number of samples (default: to the end).
+    period : int, optional
+        Period in samples: indices wrap around, so a periodic input can be simulated for any
+        number of periods from any phase.
+
+    Returns
+    -------
+    numpy.ndarray, shape (factor + 1, count)
+    """
+    L = int(factor)
+    if count is None:
+        count = (fine.size - 1) // L - start
+    return _columns(np.asarray(fine, dtype=float), L, int(start), int(count), period)
+
+
+# -- identification ------------------------------------------------------------------------
+
+def linear_start(u_period, y_period, fs_Hz: float = FS_HZ, rel_threshold: float = 1e-3) -> dict:
+    """Linear mass-spring-damper fit ``m y'' + c y' + k y = u`` on the excited lines.
+
+    A least-squares (Levy) fit in the frequency domain of one steady-state period: at each
+    excited frequency ``U = (k - m w^2 + j c w) Y``.  It is the data-driven start of the
+    nonlinear fit: the Bouc-Wen force adds to the stiffness (``k`` here is the equivalent
+    ``k + dz/dy``) and to the damping.
+
+    Parameters
+    ----------
+    u_period, y_period : array_like, shape (P,)
+        One period of force (N) and displacement (m).
+    fs_Hz : float
+        Sampling rate, Hz.
+    rel_threshold : float
+        Lines with ``|U| > rel_threshold max|U|`` count as excited.
+
+    Returns
+    -------
+    dict
+        ``m`` (kg), ``c`` (N s/m), ``k`` (N/m).
+    """
+    u = np.asarray(u_period, dtype=float)
+    y = np.asarray(y_period, dtype=float)
+    U = np.fft.rfft(u)
+    Y = np.fft.rfft(y)
+    w = 2 * np.pi * np.arange(U.size) * fs_Hz / u.size
+    ex = np.abs(U) > rel_threshold * np.abs(U).max()
+    ex[0] = False
+    Ue, Ye, we = U[ex], Y[ex], w[ex]
+    # Unknowns (k, m, c): U = k Y - m w^2 Y + j c w Y, split into real and imaginary rows.
+    A = np.stack([Ye, -we ** 2 * Ye, 1j * we * Ye], axis=1)
+    A = np.concatenate([A.real, A.imag])
+    b = np.concatenate([Ue.real, Ue.imag])
+    k, m, c = np.linalg.lstsq(A, b, rcond=None)[0]
+    return {"m": float(m), "c": float(c), "k": float(k)}
+
+
+def generic_start(linear: dict, y_rms_m: float, split: float = 0.5, gamma_rel: float = 0.0,
+                  delta_rel: float = 0.0, nu: float = 1.0) -> dict:
+    """A generic Bouc-Wen start from a linear fit: no knowledge of the true values.
+
+    Parameters
+    ----------
+    linear : dict
+        ``m``, ``c``, ``k`` of :func:`linear_start` (kg, N s/m, N/m).
+    y_rms_m : float
+        RMS of the measured displacement, m: the scale of ``gamma`` and ``delta``.
+    split : float
+        Fraction of the linear stiffness given to the hysteresis (``alpha``); the rest is ``k``.
+    gamma_rel, delta_rel : float
+        ``gamma`` and ``delta`` (with ``beta = 1``) in units of ``1 / y_rms_m``; 0 starts from the
+        linear model.
+    nu : float
+        Bouc-Wen exponent.
+
+    Returns
+    -------
+    dict
+        The eight parameters of :data:`PARAM_NAMES`.
+    """
+    k_lin = linear["k"]
+    return {"m": linear["m"], "c": linear["c"], "k": (1 - split) * k_lin, "alpha": split * k_lin,
+            "beta": 1.0, "gamma": gamma_rel / y_rms_m, "delta": delta_rel / y_rms_m, "nu": nu}
+
+
+@dataclass
+class BoucWenFit:
+    """Result of :func:`fit_boucwen`.
+
+    Attributes
+    ----------
+    params : dict
+        The eight parameters (SI; ``beta = 1`` by normalisation, see the module notes).
+    stderr : dict
+        Standard errors (same units); None for parameters not estimated.
+    start : dict
+        The start of the fit.
+    rms_m : float
+        RMS of the simulation error against the mean of the steady periods, m.
+    noise_std_m : float
+        Noise standard deviation estimated from the period-to-period variation, m.
+    residual_std_m : float
+        RMS of the simulation error against every sample of the steady periods, m.
+    nfev, njev : int
+        Simulations without and with sensitivities.
+    wall_s : float
+        Fitting time, s (including compilation).
+    message : str
+        The optimiser's message.
+    settings : dict
+        Interpolation, factor, substeps, transient length.
+    """
+
+    params: dict
+    stderr: dict
+    start: dict
+    rms_m: float
+    noise_std_m: float
+    residual_std_m: float
+    nfev: int
+    njev: int
+    wall_s: float
+    message: str
+    settings: dict = field(default_factory=dict)
+    history: list = field(default_factory=list)
+
+
+def _periodic_sim_setup(u_period, factor, method, transient):
+    fine = fine_input(u_period, factor, method, periodic=True)
+    P = len(u_period)
+    # Start from rest ``transient`` samples before the compared period: the input is periodic,
+    # so this is the same as simulating the end of a previous period.
+    cols = sample_columns(fine, factor, start=P - transient, count=transient + P, period=P)
+    return cols
+
+
+def fit_boucwen(u, y, period: int = PERIOD_SAMPLES, drop_periods: int = 1, *,
+                start: dict | None = None, factor: int = 10, substeps: int = 1,
+                interpolation: str = "fft", transient: int | None = None,
+                free=_FREE_DEFAULT, fs_Hz: float = FS_HZ, jit: bool = True,
+                max_nfev: int = 60, simulator: BoucWenSimulator | None = None,
+                verbose: bool = False) -> BoucWenFit:
+    """Output-error least-squares fit of the benchmark model to a periodic record.
+
+    The steady periods of the record (all but the first ``drop_periods``) are averaged; the
+    model is simulated from rest over ``transient`` samples of the periodic input followed by
+    one period, and the simulated period is compared with the average.  For white noise this is
+    the same least-squares problem as comparing every steady period (the sum of squares differs
+    by a constant), at a fraction of the cost.  The optimiser is scipy's trust-region reflective
+    least squares with the exact Jacobian of the simulation.
+
+    Parameters
+    ----------
+    u, y : array_like, shape (n_periods * period,)
+        Force (N) and displacement (m).
+    period : int
+        Samples per period.
+    drop_periods : int
+        Leading periods discarded as transient.
+    start : dict, optional
+        Start (eight parameters); default :func:`generic_start` of :func:`linear_start`.
+    factor, substeps : int
+        See :class:`BoucWenSimulator`.
+    interpolation : str
+        Input reconstruction, see :func:`fine_input`.
+    transient : int, optional
+        Samples simulated before the compared period (default half a period); the model
+        forgets its initial state in about 1500 samples at the benchmark's parameters.
+    free : sequence of str
+        Estimated parameters; the others keep their start values.
+    fs_Hz : float
+        Sampling rate, Hz.
+    jit : bool
+        Compile the simulator (see :class:`BoucWenSimulator`).
+    max_nfev : int
+        Budget of optimiser iterations.
+    simulator : BoucWenSimulator, optional
+        Reuse a simulator (and its compiled functions); must match factor, substeps and free.
+    verbose : bool
+        Print one line per Jacobian.
+
+    Returns
+    -------
+    BoucWenFit
+    """
+    from scipy.optimize import least_squares
+
+    t0 = time.perf_counter()
+    u = np.asarray(u, dtype=float).ravel()
+    y = np.asarray(y, dtype=float).ravel()
+    P = int(period)
+    nper = u.size // P
+    if u.size != y.size or nper * P != u.size or nper - drop_periods < 1:
+        raise StudioError(f"need whole periods of {P} samples and at least one kept period; got "
+                          f"{u.size} input and {y.size} output samples")
+    Y = y.reshape(nper, P)[drop_periods:]
+    ybar = Y.mean(axis=0)
+    n_kept = Y.shape[0]
+    noise_std = float(np.sqrt(np.sum((Y - ybar) ** 2) / max(1, (n_kept - 1) * P))) \
+        if n_kept > 1 else float("nan")
+    u_per = u[:P]
+    if start is None:
+        start = generic_start(linear_start(u_per, ybar, fs_Hz), float(np.std(ybar)))
+    start = {k: float(start[k]) for k in PARAM_NAMES}
+    free = tuple(free)
+    sim = simulator or BoucWenSimulator(factor, substeps, free, fs_Hz, jit)
+    if sim.free != free or sim.factor != factor or sim.substeps != substeps:
+        raise StudioError("the simulator's factor, substeps or free parameters differ from the fit's")
+    transient = P // 2 if transient is None else int(transient)
+    cols = _periodic_sim_setup(u_per, factor, interpolation, transient)
+
+    # Scale each parameter by a data-driven magnitude so the trust region is round.
+    y_rms = float(np.std(ybar))
+    k_scale = abs(start["k"]) + abs(start["alpha"])
+    scale = {"m": abs(start["m"]), "c": abs(start["c"]) or 1.0, "k": k_scale, "alpha": k_scale,
+             "beta": 1.0, "gamma": 1.0 / y_rms, "delta": 1.0 / y_rms, "nu": 1.0}
+    sc = np.array([scale[f] for f in free])
+
+    def unpack(theta):
+        p = dict(start)
+        p.update({f: float(v) * s for f, v, s in zip(free, theta, sc)})
+        return p
+
+    counts = {"f": 0, "j": 0}
+    history = []
+    cache = {}
+
+    def fun(theta):
+        counts["f"] += 1
+        yh = sim.simulate(cols, unpack(theta))[transient:]
+        r = yh - ybar
+        if not np.all(np.isfinite(r)):
+            return np.full(P, 1.0)  # an unstable trial point: a large, finite residual
+        history.append(float(np.sqrt(np.mean(r ** 2))))
+        return r
+
+    def jac(theta):
+        counts["j"] += 1
+        yh, J = sim.sensitivities(cols, unpack(theta))
+        J = J[transient:] * sc
+        if verbose:
+            r = yh[transient:] - ybar
+            print(f"  jac {counts['j']:3d}: rms {np.sqrt(np.mean(r ** 2)):.4e} m  "
+                  f"{ {k: round(v, 6) for k, v in unpack(theta).items()} }")
+        cache["J"] = J
+        if not np.all(np.isfinite(J)):
+            raise SolverError("non-finite sensitivities in the Bouc-Wen fit")
+        return J
+
+    theta0 = np.array([start[f] for f in free]) / sc
+    lower = np.full(len(free), -np.inf)
+    upper = np.full(len(free), np.inf)
+    if "nu" in free:
+        # |z|^nu with nu <= 0 is singular at z = 0; the bound keeps the trial points regular.
+        lower[free.index("nu")] = 0.05
+    for name in ("m",):
+        if name in free:
+            lower[free.index(name)] = 1e-6
+    res = least_squares(fun, theta0, jac=jac, bounds=(lower, upper), method="trf",
+                        x_scale=1.0, xtol=1e-10, ftol=1e-12, gtol=1e-10, max_nfev=max_nfev)
+    params = unpack(res.x)
+    yh, J = sim.sensitivities(cols, params)
+    r = yh[transient:] - ybar
+    J = J[transient:]
+    rms = float(np.sqrt(np.mean(r ** 2)))
+    # Every kept period carries the same model error r, so the full residual sum of squares is
+    # n_kept |r|^2 + the period-to-period scatter; its Jacobian is J stacked n_kept times.
+    ssr_full = n_kept * float(np.sum(r ** 2)) + float(np.sum((Y - ybar) ** 2))
+    dof = n_kept * P - len(free)
+    sigma2 = ssr_full / dof
+    try:
+        cov = sigma2 * np.linalg.inv(n_kept * (J.T @ J))
+        se = np.sqrt(np.diag(cov))
+    except np.linalg.LinAlgError:
+        se = np.full(len(free), np.nan)
+    stderr = {k: None for k in PARAM_NAMES}
+    stderr.update({f: float(s) for f, s in zip(free, se)})
+    return BoucWenFit(params=params, stderr=stderr, start=start, rms_m=rms,
+                      noise_std_m=noise_std, residual_std_m=float(math.sqrt(ssr_full / (n_kept * P))),
+                      nfev=counts["f"], njev=counts["j"] + 1, wall_s=time.perf_counter() - t0,
+                      message=str(res.message),
+                      settings={"interpolation": interpolation, "factor": factor,
+                                "substeps": substeps, "transient_samples": transient,
+                                "compiled": bool(sim.compiled)},
+                      history=history)

@@ -1,0 +1,110 @@
+"""Executors for scenario sets: in-process vectorised (default) or a Dask cluster.
+
+A Monte Carlo robustness study can outgrow one machine; the executors split the scenarios into
+chunks, and each chunk is one mapped CasADi simulation.  Workers rebuild the controller from its
+name, options and parameters (CasADi objects are not shipped over the network), so a cluster
+gets exactly the same numbers as the local process.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from studio.simulate import IOChain, simulate
+
+
+def _metrics_chunk(problem, controller_spec, scenarios: list[dict]) -> dict:
+    """Simulate one chunk of scenarios; ``controller_spec = (name, params, options)`` or a
+    Controller instance."""
+    if isinstance(controller_spec, tuple):
+        from studio.tune.tuner import build_controller
+
+        name, params, options = controller_spec
+        controller = build_controller(problem, name, params, **options)
+    else:
+        controller = controller_spec
+    res = simulate(problem, controller, scenarios=scenarios, quantize="exact")
+    e = res.r_m[None, :] - res.x_m
+    io = IOChain.from_problem(problem)
+    u = res.u_V
+    lo, hi = io.u_min_V, io.u_max_V
+    tol = 1e-9 + (problem.actuator.dac_lsb_V * problem.actuator.amplifier_gain
+                  if not problem.actuator.ideal else 0.0)
+    sat = np.mean((u[0] <= lo + tol) | (u[0] >= hi - tol)) if lo is not None else 0.0
+    return {"rms_m": np.sqrt(np.mean(e ** 2, axis=1)).tolist(),
+            "pp_m": (e.max(axis=1) - e.min(axis=1)).tolist(),
+            "u_min_V": float(u.min()), "u_max_V": float(u.max()),
+            "saturation_fraction": float(sat)}
+
+
+def _merge(parts: list[dict]) -> dict:
+    out = {"rms_m": [], "pp_m": []}
+    for p in parts:
+        out["rms_m"] += p["rms_m"]
+        out["pp_m"] += p["pp_m"]
+    out["u_min_V"] = min(p["u_min_V"] for p in parts)
+    out["u_max_V"] = max(p["u_max_V"] for p in parts)
+    out["saturation_fraction"] = parts[0]["saturation_fraction"]  # chunk 0 holds the nominal
+    return out
+
+
+class InProcessExecutor:
+    """Every scenario in one vectorised CasADi call in this process."""
+
+    def evaluate(self, problem, controller, scenarios: list[dict]) -> dict:
+        return _metrics_chunk(problem, controller, scenarios)
+
+
+class DaskExecutor:
+    """Scenario chunks on a ``dask.distributed`` cluster.
+
+    Parameters
+    ----------
+    workers : int, optional
+        Start a local cluster (processes on this machine, loopback only) with this many workers.
+    scheduler : str, optional
+        Address of an existing scheduler (``tcp://host:8786``) instead.
+    chunk : int
+        Scenarios per task.
+    """
+
+    def __init__(self, workers: int | None = None, scheduler: str | None = None, chunk: int = 8):
+        self.workers = workers
+        self.scheduler = scheduler
+        self.chunk = chunk
+        self._client = None
+        self._cluster = None
+
+    def _connect(self):
+        if self._client is None:
+            from dask.distributed import Client, LocalCluster
+
+            if self.scheduler:
+                self._client = Client(self.scheduler)
+            else:
+                self._cluster = LocalCluster(n_workers=self.workers or 2, threads_per_worker=1,
+                                             host="127.0.0.1", dashboard_address=None,
+                                             processes=True)
+                self._client = Client(self._cluster)
+        return self._client
+
+    def evaluate(self, problem, controller, scenarios: list[dict]) -> dict:
+        client = self._connect()
+        spec = (controller.name, dict(controller.params), getattr(controller, "options", {}))
+        chunks = [scenarios[i:i + self.chunk] for i in range(0, len(scenarios), self.chunk)]
+        futures = [client.submit(_metrics_chunk, problem, spec, c, pure=False) for c in chunks]
+        return _merge(client.gather(futures))
+
+    def close(self):
+        if self._client is not None:
+            self._client.close()
+        if self._cluster is not None:
+            self._cluster.close()
+        self._client = self._cluster = None
+
+
+def make_executor(workers: int | None = None, scheduler: str | None = None):
+    """In-process unless ``workers`` or ``scheduler`` is given."""
+    if workers or scheduler:
+        return DaskExecutor(workers=workers, scheduler=scheduler)
+    return InProcessExecutor()

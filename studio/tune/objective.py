@@ -1,0 +1,196 @@
+"""Tuning objectives: closed-loop RMS tracking error over a scenario set, as CasADi functions.
+
+The objective of a controller parameter vector is the RMS of ``r - x`` (reference against the
+*true* position) of the sampled-data closed loop with the problem's full I/O chain, for every
+scenario of the parameter-variation set.  It is built once as a CasADi function of the tuned
+parameters (in the optimiser's scale), so gradient-based tuning gets exact derivatives through the
+whole simulation and PSO evaluates all its particles in one mapped call.
+
+The quantisers are replaced by their additive-noise model while optimising (``quantize="dither"``,
+see :mod:`studio.simulate`), because rounding has zero derivative; every reported number comes
+from :func:`evaluate`, which uses the exact quantisers.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from studio.simulate import ClosedLoop, IOChain, noise_sequences, reference_for_controller
+from studio.errors import DesignError
+
+
+def jit_function(name: str, inputs, outputs, jit: bool = True) -> ca.Function:
+    """A CasADi function, compiled to machine code when a C compiler is available.
+
+    Compilation takes seconds but makes the 10^5-step closed loop 3-5x faster, which dominates
+    tuning; without a compiler the CasADi virtual machine gives the same numbers, slower.
+    """
+    if jit:
+        try:
+            return ca.Function(name, inputs, outputs, {
+                "jit": True, "compiler": "shell",
+                "jit_options": {"flags": ["-O2"], "verbose": False}})
+        except RuntimeError:
+            pass
+    return ca.Function(name, inputs, outputs)
+
+
+@dataclass(frozen=True)
+class Scaling:
+    """Map between the optimiser's variables and controller parameters.
+
+    A parameter with a positive lower bound is optimised as ``log10`` of its value (gains and time
+    constants span decades); one whose range includes 0 or negatives, linearly.
+    """
+
+    names: tuple
+    lower: np.ndarray
+    upper: np.ndarray
+    log: np.ndarray
+
+    @classmethod
+    def from_bounds(cls, bounds: dict) -> "Scaling":
+        names = tuple(bounds)
+        lo = np.array([bounds[n][0] for n in names], float)
+        hi = np.array([bounds[n][1] for n in names], float)
+        if np.any(lo >= hi):
+            bad = [n for n, a, b in zip(names, lo, hi) if a >= b]
+            raise DesignError(f"tunable bounds reversed for {bad}")
+        log = lo > 0
+        return cls(names, lo, hi, log)
+
+    @property
+    def z_lower(self) -> np.ndarray:
+        return np.where(self.log, np.log10(np.where(self.log, self.lower, 1.0)), self.lower)
+
+    @property
+    def z_upper(self) -> np.ndarray:
+        return np.where(self.log, np.log10(np.where(self.log, self.upper, 1.0)), self.upper)
+
+    def to_params(self, z) -> dict:
+        z = np.asarray(z, float)
+        v = np.where(self.log, 10.0 ** z, z)
+        return {n: float(x) for n, x in zip(self.names, v)}
+
+    def to_z(self, params: dict) -> np.ndarray:
+        v = np.array([params[n] for n in self.names], float)
+        v = np.clip(v, self.lower, self.upper)
+        return np.where(self.log, np.log10(np.where(self.log, v, 1.0)), v)
+
+    def symbolic(self, z: ca.MX):
+        """Parameter values as CasADi expressions of ``z``."""
+        return [10 ** z[i] if self.log[i] else z[i] for i in range(len(self.names))]
+
+
+class TuningObjective:
+    """RMS tracking error per scenario as a function of the tuned parameters.
+
+    Parameters
+    ----------
+    problem : studio.problem.Problem
+    controller : studio.controllers.base.Controller
+        The controller (its current parameters are the values of untuned entries).
+    scaling : Scaling
+        Which parameters are tuned, their bounds and scale.
+    scenarios : list of dict
+        Plant-parameter overrides (scenario 0 nominal).
+    horizon_s : float
+        Simulated time for the objective, s (a periodic reference needs only a few periods).
+    quantize : {"dither", "exact"}
+    jit : bool
+        Compile the objective to machine code.
+    """
+
+    def __init__(self, problem, controller, scaling: Scaling, scenarios: list[dict],
+                 horizon_s: float | None = None, quantize: str = "dither", jit: bool = True,
+                 seed: int | None = None):
+        self.problem = problem
+        self.controller = controller
+        self.scaling = scaling
+        self.scenarios = scenarios
+        self.horizon_s = min(problem.reference.duration_s, horizon_s or problem.reference.duration_s)
+        self.quantize = quantize
+        self.jit = jit
+        self.seed = problem.seed if seed is None else seed
+        self.evaluations = 0
+        self._f = None
+        self._fj = None
+        self._batch = {}
+
+    def _setup(self):
+        p = self.problem
+        io = IOChain.from_problem(p)
+        plant = p.plant()
+        self.loop = ClosedLoop(plant, self.controller, io, p.Ts_s,
+                               substeps=p.simulation.substeps or None, quantize=self.quantize,
+                               integrator=p.simulation.integrator)
+        n = int(round(self.horizon_s / p.Ts_s)) + 1
+        t = np.arange(n) * p.Ts_s
+        r = p.reference_m(t)
+        rc = reference_for_controller(p, self.controller, t)
+        noise, dither = noise_sequences(n, io, self.seed)
+        S = len(self.scenarios)
+        pp = np.stack([plant.param_vector(s) for s in self.scenarios], axis=1)
+        step = self.loop.step_function()
+        step_c = jit_function("loop_step_c", step.sx_in(), step.call(step.sx_in()), self.jit)
+        horizon = step_c.mapaccum("loop", n)
+        z = ca.MX.sym("z", len(self.scaling.names))
+        pvec = self.controller.param_vector()
+        entries = [ca.MX(float(v)) for v in pvec]
+        for name, expr in zip(self.scaling.names, self.scaling.symbolic(z)):
+            entries[self.controller.param_names.index(name)] = expr
+        pc = ca.vertcat(*entries)
+        w0 = self.loop.initial_state()
+        # scenarios in parallel on the machine's cores; r, noise and dither are shared
+        # (common random numbers make the scenarios comparable)
+        mapped = horizon.map(S, "thread", 2) if S > 1 else horizon
+        _, out = mapped(ca.repmat(ca.DM(w0), 1, S), ca.repmat(ca.DM(rc[None, :]), 1, S),
+                        ca.repmat(ca.DM(noise[None, :]), 1, S), ca.repmat(ca.DM(dither), 1, S),
+                        ca.DM(pp), ca.repmat(pc, 1, S))
+        E = ca.reshape(ca.repmat(ca.DM(r[None, :]), 1, S) - out[0, :], n, S)
+        J = ca.sqrt(ca.sum1(E ** 2) / n).T
+        self._f = ca.Function("tuning_cost", [z], [J], ["z"], ["rms_m"])
+        self._fj = ca.Function("tuning_cost_jac", [z], [J, ca.jacobian(J, z)], ["z"],
+                               ["rms_m", "drms_dz"])
+
+    def value(self, z) -> np.ndarray:
+        """RMS error per scenario, m."""
+        if self._f is None:
+            self._setup()
+        self.evaluations += 1
+        return np.array(self._f(np.asarray(z, float))).ravel()
+
+    def value_and_jacobian(self, z):
+        """RMS error per scenario (m) and its Jacobian w.r.t. the optimiser variables."""
+        if self._fj is None:
+            self._setup()
+        self.evaluations += 1
+        J, dJ = self._fj(np.asarray(z, float))
+        return np.array(J).ravel(), np.array(dJ)
+
+    def batch(self, Z: np.ndarray) -> np.ndarray:
+        """RMS per (particle, scenario) for a batch ``Z`` of shape (n_points, n_z), one mapped call."""
+        if self._f is None:
+            self._setup()
+        n = Z.shape[0]
+        if n not in self._batch:
+            self._batch[n] = self._f.map(n, "thread", 2)
+        self.evaluations += n
+        out = np.array(self._batch[n](np.asarray(Z, float).T))
+        return out.T.reshape(n, -1)
+
+
+def aggregate(J: np.ndarray, objective: str) -> float:
+    """Worst-case (max) or mean over scenarios."""
+    return float(np.max(J) if objective == "worst" else np.mean(J))
+
+
+def is_finite(x) -> bool:
+    return bool(np.all(np.isfinite(x)))
+
+
+__all__ = ["Scaling", "TuningObjective", "aggregate", "jit_function", "is_finite", "math"]

@@ -1,0 +1,266 @@
+"""Systematic tuning of a controller over the problem's scenario set.
+
+``tune(problem, "imc", filter_order=2)`` chooses the controller's tunable parameters to minimise
+the worst-case (or mean) RMS tracking error over the nominal plant and its parameter-variation
+scenarios, with the problem's full I/O chain in the loop:
+
+- ``optimizer="gradient"`` (default): SLSQP on the epigraph form ``min t s.t. J_s(z) <= t`` for the
+  worst case (L-BFGS-B on the mean), with exact CasADi derivatives through the simulation;
+- ``optimizer="pso"``: the studio's particle swarm, all particles per iteration in one mapped call;
+- integer choices (the IMC filter order when not given) by enumeration.
+
+After optimising, :func:`evaluate` re-simulates the whole horizon with exact quantisers for every
+scenario; those are the numbers reported.  Constraints checked there: the fraction of samples at
+the voltage limits (``max_saturation_fraction``) and, when the controller has a linearisation,
+gain and phase margins of the nominal loop (``min_gain_margin_dB``, ``min_phase_margin_deg``).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+from scipy import optimize
+
+from studio.errors import DesignError, SolverError
+from studio.tune.objective import Scaling, TuningObjective, aggregate
+
+#: reported constraints (defaults; a tuning run states the values it used)
+MAX_SATURATION_FRACTION = 0.02
+MIN_GAIN_MARGIN_DB = 6.0
+MIN_PHASE_MARGIN_DEG = 30.0
+
+FILTER_ORDERS = (2, 3, 4)
+
+
+@dataclass
+class TuneResult:
+    """Outcome of a tuning run (all errors in m, voltages in V, times in s)."""
+
+    controller: str
+    options: dict
+    params: dict
+    tuned: list
+    objective: str
+    optimizer: str
+    rms_m: float
+    pp_m: float
+    worst_rms_m: float
+    mean_rms_m: float
+    scenario_rms_m: list
+    scenario_pp_m: list
+    u_min_V: float
+    u_max_V: float
+    saturation_fraction: float
+    margins: dict
+    constraints: dict
+    evaluations: int
+    wall_s: float
+    converged: bool
+    message: str
+    history: list = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def summary(self) -> dict:
+        """The ``--json`` object of ``studio tune``."""
+        keys = ["controller", "params", "objective", "rms_m", "pp_m", "worst_rms_m", "u_min_V",
+                "u_max_V", "margins", "evaluations", "wall_s"]
+        d = {k: getattr(self, k) for k in keys}
+        d.update({"options": self.options, "optimizer": self.optimizer,
+                  "mean_rms_m": self.mean_rms_m, "constraints": self.constraints,
+                  "converged": self.converged, "message": self.message})
+        return d
+
+
+def build_controller(problem, name: str, params: dict | None = None, **options):
+    """The named controller designed for ``problem`` (see :mod:`studio.controllers.registry`)."""
+    from studio.controllers.registry import make_controller
+    from studio.simulate import control_context
+
+    return make_controller(name, control_context(problem), params, **options)
+
+
+def default_horizon_s(problem) -> float:
+    """Tuning horizon: three periods of a periodic reference (start-up transient plus two steady
+    periods), at most the problem's duration; the full horizon is always used for reporting."""
+    f = problem.reference.options.get("frequency_Hz")
+    if problem.reference.signal == "rectified_sine" and f:
+        period = 1.0 / float(f)
+    elif f:
+        period = 1.0 / float(f)
+    else:
+        return problem.reference.duration_s
+    return min(problem.reference.duration_s, 3.0 * period)
+
+
+def evaluate(problem, controller, scenarios: list[dict] | None = None, executor=None) -> dict:
+    """Full-horizon closed-loop metrics with exact quantisers, per scenario.
+
+    Returns
+    -------
+    dict with ``rms_m``, ``pp_m`` (lists per scenario, scenario 0 nominal), ``u_min_V``,
+    ``u_max_V``, ``saturation_fraction`` (nominal: samples at a voltage limit / all samples).
+    """
+    from studio.tune.executor import InProcessExecutor
+
+    scen = scenarios if scenarios is not None else problem.scenarios()
+    ex = executor or InProcessExecutor()
+    return ex.evaluate(problem, controller, scen)
+
+
+def _margins(problem, controller) -> dict:
+    try:
+        from studio.controllers.analysis import loop_analysis
+    except ImportError:
+        return {}
+    try:
+        a = loop_analysis(problem, controller)
+    except Exception as exc:  # a controller without a meaningful linearisation
+        return {"available": False, "reason": str(exc).splitlines()[0][:200]}
+    d = a.to_dict() if hasattr(a, "to_dict") else dict(a)
+    keep = {k: d[k] for k in d if not isinstance(d[k], (list, np.ndarray))}
+    keep["available"] = True
+    return keep
+
+
+def _gradient(obj: TuningObjective, z0: np.ndarray, objective: str, max_iter: int, history):
+    zl, zu = obj.scaling.z_lower, obj.scaling.z_upper
+    scale = 1e9  # optimise in nm: SLSQP's tolerances are absolute
+
+    def fj(z):
+        J, dJ = obj.value_and_jacobian(z)
+        history.append((obj.evaluations, aggregate(J, objective)))
+        return J * scale, dJ * scale
+
+    cache = {}
+
+    def cached(z):
+        key = tuple(np.round(z, 15))
+        if key not in cache:
+            cache.clear()
+            cache[key] = fj(z)
+        return cache[key]
+
+    if objective == "mean":
+        res = optimize.minimize(lambda z: float(np.mean(cached(z)[0])), z0,
+                                jac=lambda z: np.mean(cached(z)[1], axis=0), method="L-BFGS-B",
+                                bounds=list(zip(zl, zu)), options={"maxiter": max_iter})
+        return res.x, bool(res.success), str(res.message)
+    J0 = cached(z0)[0]
+    x0 = np.concatenate([z0, [float(np.max(J0))]])
+    nz = len(z0)
+    cons = {"type": "ineq",
+            "fun": lambda v: v[nz] - cached(v[:nz])[0],
+            "jac": lambda v: np.hstack([-cached(v[:nz])[1], np.ones((len(J0), 1))])}
+    res = optimize.minimize(lambda v: v[nz], x0, jac=lambda v: np.r_[np.zeros(nz), 1.0],
+                            method="SLSQP", constraints=[cons],
+                            bounds=list(zip(zl, zu)) + [(0, None)],
+                            options={"maxiter": max_iter, "ftol": 1e-6})
+    return res.x[:nz], bool(res.success), str(res.message)
+
+
+def _pso(obj: TuningObjective, z0, objective: str, max_iter: int, seed, history, progress):
+    from studio.identify.pso import ParticleSwarm
+
+    def cost(Z):
+        J = obj.batch(Z)
+        f = np.max(J, axis=1) if objective == "worst" else np.mean(J, axis=1)
+        history.append((obj.evaluations, float(np.min(f))))
+        return f
+
+    pso = ParticleSwarm(max_iter=max_iter, stall_iterations=max(10, max_iter // 4), seed=seed,
+                        progress=progress)
+    res = pso.minimize(cost, obj.scaling.z_lower, obj.scaling.z_upper, x0=z0[None, :])
+    return res.x, bool(res.converged), res.message
+
+
+def tune(problem, name: str, *, filter_order: int | None = None, objective: str = "worst",
+         optimizer: str = "gradient", seed: int | None = None, horizon_s: float | None = None,
+         max_iter: int | None = None, executor=None, progress: bool = False,
+         jit: bool = True) -> TuneResult:
+    """Tune controller ``name`` for ``problem``; see the module docstring.
+
+    Parameters
+    ----------
+    problem : studio.problem.Problem
+    name : str
+        Controller name: ``ff``, ``ff-pid``, ``imc``, ``imc2dof``, ``mimc``, ``fuzzy`` (or ``pid``).
+    filter_order : int, optional
+        IMC filter order; when None for an IMC-family controller, 2, 3 and 4 are each tuned and
+        the best kept.
+    objective : {"worst", "mean"}
+        Aggregation of the RMS error over scenarios.
+    optimizer : {"gradient", "pso"}
+    seed : int, optional
+        Seed of the PSO and the sensor-noise sequence (default: the problem's seed).
+    horizon_s : float, optional
+        Simulated time of the objective, s (default: :func:`default_horizon_s`).
+    max_iter : int, optional
+        Optimiser iterations (default 40 gradient, 60 PSO).
+    """
+    if objective not in ("worst", "mean"):
+        raise DesignError(f"objective must be 'worst' or 'mean', got {objective!r}")
+    if optimizer not in ("gradient", "pso"):
+        raise DesignError(f"optimizer must be 'gradient' or 'pso', got {optimizer!r}")
+    imc_family = name in ("imc", "imc2dof", "mimc")
+    if filter_order is not None and not imc_family:
+        raise DesignError(f"--filter-order applies to imc, imc2dof and mimc, not to {name!r}")
+    if imc_family and filter_order is None:
+        best = None
+        for n in FILTER_ORDERS:
+            r = tune(problem, name, filter_order=n, objective=objective, optimizer=optimizer,
+                     seed=seed, horizon_s=horizon_s, max_iter=max_iter, executor=executor,
+                     progress=progress, jit=jit)
+            if best is None or r.worst_rms_m < best.worst_rms_m:
+                best = r
+        best.message += f" (filter order chosen by enumeration over {list(FILTER_ORDERS)})"
+        return best
+
+    t0 = time.perf_counter()
+    options = {"filter_order": filter_order} if imc_family else {}
+    controller = build_controller(problem, name, **options)
+    bounds = controller.tunable()
+    history: list = []
+    scenarios = problem.scenarios()
+    seed = problem.seed if seed is None else seed
+    evaluations = 0
+    converged, message = True, "nothing to tune: the controller has no tunable parameters"
+    if bounds:
+        scaling = Scaling.from_bounds(bounds)
+        obj = TuningObjective(problem, controller, scaling, scenarios,
+                              horizon_s=horizon_s or default_horizon_s(problem), jit=jit, seed=seed)
+        z0 = scaling.to_z(controller.params)
+        try:
+            if optimizer == "gradient":
+                z, converged, message = _gradient(obj, z0, objective, max_iter or 40, history)
+            else:
+                z, converged, message = _pso(obj, z0, objective, max_iter or 60, seed, history,
+                                             progress)
+        except RuntimeError as exc:
+            raise SolverError(f"tuning {name}: CasADi evaluation failed ({str(exc).splitlines()[-1]})") \
+                from None
+        evaluations = obj.evaluations
+        tuned = scaling.to_params(z)
+        controller = build_controller(problem, name, tuned, **options)
+    ev = evaluate(problem, controller, scenarios, executor)
+    margins = _margins(problem, controller)
+    cons = {"max_saturation_fraction": MAX_SATURATION_FRACTION,
+            "saturation_ok": ev["saturation_fraction"] <= MAX_SATURATION_FRACTION}
+    if margins.get("available"):
+        gm, pm = margins.get("gain_margin_dB"), margins.get("phase_margin_deg")
+        cons.update({"min_gain_margin_dB": MIN_GAIN_MARGIN_DB,
+                     "min_phase_margin_deg": MIN_PHASE_MARGIN_DEG,
+                     "margins_ok": bool((gm is None or gm >= MIN_GAIN_MARGIN_DB)
+                                        and (pm is None or pm >= MIN_PHASE_MARGIN_DEG))})
+    rms = ev["rms_m"]
+    return TuneResult(
+        controller=name, options=options, params=dict(controller.params),
+        tuned=list(bounds), objective=objective, optimizer=optimizer, rms_m=rms[0],
+        pp_m=ev["pp_m"][0], worst_rms_m=float(np.max(rms)), mean_rms_m=float(np.mean(rms)),
+        scenario_rms_m=list(rms), scenario_pp_m=list(ev["pp_m"]), u_min_V=ev["u_min_V"],
+        u_max_V=ev["u_max_V"], saturation_fraction=ev["saturation_fraction"], margins=margins,
+        constraints=cons, evaluations=evaluations, wall_s=time.perf_counter() - t0,
+        converged=converged, message=message, history=[list(h) for h in history])
