@@ -95,12 +95,12 @@ class FeedForwardPID(Controller):
     def default_params(self) -> dict:
         """PI-dominant defaults for the thesis stage (Table 1) at 10 kHz.
 
-        ``ti_s = 0.1`` s cancels the slow pole (``-K/D`` = -10 rad/s), ``kp_V_per_m = 5e7`` puts
-        the crossover near ``Kp T/(K Ti)`` ~ 1e3 rad/s, well below the fast pole (1.4e4 rad/s)
+        ``ti_s = 0.1`` s cancels the slow pole (``-K/D`` = -10 rad/s), ``kp_V_per_m = 1e8`` puts
+        the crossover near ``Kp T/(K Ti)`` ~ 1.8e3 rad/s, well below the fast pole (1.4e4 rad/s)
         and the phase lost to one sample of delay plus the hold; a small filtered derivative;
         ``tt_s`` ten samples (Astrom and Hagglund suggest ``Td < Tt < Ti``).
         """
-        d = {"kp_V_per_m": 5e7, "ti_s": 0.1, "td_s": 1e-5, "tt_s": 1e-3, "n_filter": 10.0}
+        d = {"kp_V_per_m": 1e8, "ti_s": 0.1, "td_s": 1e-5, "tt_s": 1e-3, "n_filter": 10.0}
         if self.feedforward is not None:
             d.update({f"ff_{k}": v for k, v in self.feedforward.params.items()})
         return d

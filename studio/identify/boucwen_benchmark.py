@@ -54,8 +54,9 @@ from studio.models.plant import LinearParams, Plant
 __all__ = [
     "FS_HZ", "PERIOD_SAMPLES", "N_TRAIN_PERIODS", "DATA_ENV_VAR", "PARAM_NAMES",
     "PUBLISHED_RMS_M", "INTERPOLATIONS", "BenchmarkData", "default_data_path", "load_benchmark",
-    "fft_interpolate_periodic", "fine_input", "fit_chirp", "BoucWenSimulator", "BoucWenFit",
-    "linear_start", "generic_start", "fit_boucwen", "simulate_test_sets", "run_benchmark",
+    "fft_interpolate_periodic", "fine_input", "fit_chirp", "sample_columns", "BoucWenSimulator",
+    "BoucWenFit", "linear_start", "generic_start", "fit_boucwen", "simulate_test_sets",
+    "PROBLEM_KEYS", "default_problem_path", "run_benchmark", "interpolation_study",
 ]
 
 #: Sampling rate of the benchmark data, Hz.
@@ -339,7 +340,9 @@ def fine_input(u, factor: int, method: str = "fft", periodic: bool = True,
     raised-cosine weight, a linear-prediction continuation of its end into a backward
     continuation of its start, so the extended record is periodic and smooth; the spectrum is then
     zero-padded.  The blend only touches the padding, which is discarded.  On the benchmark's
-    sine sweep this reproduces the exact sweep between samples to about 3e-6 N (of 40 N).
+    sine sweep this reproduces the exact sweep between samples to about 1e-5 N (of 40 N), see
+    :func:`fit_chirp`.  Without ``periodic``, ``linear`` and ``cubic`` hold the last sample over
+    the final interval (which only feeds the state after the last sample).
     """
     u = np.asarray(u, dtype=float).ravel()
     L = int(factor)
@@ -657,7 +660,7 @@ def linear_start(u_period, y_period, fs_Hz: float = FS_HZ, rel_threshold: float 
     return {"m": float(m), "c": float(c), "k": float(k)}
 
 
-def generic_start(linear: dict, y_rms_m: float, split: float = 0.5, gamma_rel: float = 0.0,
+def generic_start(linear: dict, y_rms_m: float, split: float = 0.5, gamma_rel: float = 0.5,
                   delta_rel: float = 0.0, nu: float = 1.0) -> dict:
     """A generic Bouc-Wen start from a linear fit: no knowledge of the true values.
 
@@ -670,8 +673,10 @@ def generic_start(linear: dict, y_rms_m: float, split: float = 0.5, gamma_rel: f
     split : float
         Fraction of the linear stiffness given to the hysteresis (``alpha``); the rest is ``k``.
     gamma_rel, delta_rel : float
-        ``gamma`` and ``delta`` (with ``beta = 1``) in units of ``1 / y_rms_m``; 0 starts from the
-        linear model.
+        ``gamma`` and ``delta`` (with ``beta = 1``) in units of ``1 / y_rms_m``.  The default
+        (0.5, 0) is a dissipative, symmetric loop whose force bends by about half its linear
+        value over one RMS displacement; ``gamma = 0`` is a poor start (a loop without width,
+        from which the fit can fall into ``gamma ~ 0``).
     nu : float
         Bouc-Wen exponent.
 
@@ -707,6 +712,10 @@ class BoucWenFit:
         Simulations without and with sensitivities.
     wall_s : float
         Fitting time, s (including compilation).
+    cpu_s : float
+        Processor time of the fit, s (this process).
+    residual_acf : list of float
+        Autocorrelation of the residual at lags 1, 2, 3 samples (white noise: about 0).
     message : str
         The optimiser's message.
     settings : dict
@@ -722,6 +731,8 @@ class BoucWenFit:
     nfev: int
     njev: int
     wall_s: float
+    cpu_s: float
+    residual_acf: list
     message: str
     settings: dict = field(default_factory=dict)
     history: list = field(default_factory=list)
@@ -766,8 +777,9 @@ def fit_boucwen(u, y, period: int = PERIOD_SAMPLES, drop_periods: int = 1, *,
     interpolation : str
         Input reconstruction, see :func:`fine_input`.
     transient : int, optional
-        Samples simulated before the compared period (default half a period); the model
-        forgets its initial state in about 1500 samples at the benchmark's parameters.
+        Samples simulated before the compared period (default ``min(period, 2048)``); the model
+        forgets its initial state in about 1500 samples at the benchmark's parameters, and
+        :func:`run_benchmark` checks this at the estimate.
     free : sequence of str
         Estimated parameters; the others keep their start values.
     fs_Hz : float
@@ -788,6 +800,7 @@ def fit_boucwen(u, y, period: int = PERIOD_SAMPLES, drop_periods: int = 1, *,
     from scipy.optimize import least_squares
 
     t0 = time.perf_counter()
+    c0 = time.process_time()
     u = np.asarray(u, dtype=float).ravel()
     y = np.asarray(y, dtype=float).ravel()
     P = int(period)
@@ -808,7 +821,7 @@ def fit_boucwen(u, y, period: int = PERIOD_SAMPLES, drop_periods: int = 1, *,
     sim = simulator or BoucWenSimulator(factor, substeps, free, fs_Hz, jit)
     if sim.free != free or sim.factor != factor or sim.substeps != substeps:
         raise StudioError("the simulator's factor, substeps or free parameters differ from the fit's")
-    transient = P // 2 if transient is None else int(transient)
+    transient = min(P, 2048) if transient is None else int(transient)
     cols = _periodic_sim_setup(u_per, factor, interpolation, transient)
 
     # Scale each parameter by a data-driven magnitude so the trust region is round.
@@ -820,7 +833,7 @@ def fit_boucwen(u, y, period: int = PERIOD_SAMPLES, drop_periods: int = 1, *,
 
     def unpack(theta):
         p = dict(start)
-        p.update({f: float(v) * s for f, v, s in zip(free, theta, sc)})
+        p.update({f: float(v * s) for f, v, s in zip(free, theta, sc)})
         return p
 
     counts = {"f": 0, "j": 0}
@@ -877,11 +890,296 @@ def fit_boucwen(u, y, period: int = PERIOD_SAMPLES, drop_periods: int = 1, *,
         se = np.full(len(free), np.nan)
     stderr = {k: None for k in PARAM_NAMES}
     stderr.update({f: float(s) for f, s in zip(free, se)})
+    # The standard errors assume white noise; the residual's autocorrelation tells whether
+    # that holds (near 0 at lags >= 1 for white noise, +-1/sqrt(n) by chance).
+    e = (Y - yh[transient:]).ravel()
+    e = e - e.mean()
+    acf = [float(np.dot(e[:-j], e[j:]) / np.dot(e, e)) for j in (1, 2, 3)]
     return BoucWenFit(params=params, stderr=stderr, start=start, rms_m=rms,
                       noise_std_m=noise_std, residual_std_m=float(math.sqrt(ssr_full / (n_kept * P))),
                       nfev=counts["f"], njev=counts["j"] + 1, wall_s=time.perf_counter() - t0,
+                      cpu_s=time.process_time() - c0, residual_acf=acf,
                       message=str(res.message),
                       settings={"interpolation": interpolation, "factor": factor,
                                 "substeps": substeps, "transient_samples": transient,
                                 "compiled": bool(sim.compiled)},
                       history=history)
+
+
+# -- test sets and the benchmark run --------------------------------------------------------
+
+def simulate_test_sets(params: dict, data: BenchmarkData, factor: int = 10, substeps: int = 1,
+                       interpolation: str = "fft", periods: int = 3,
+                       simulator: BoucWenSimulator | None = None, which=("multisine", "sinesweep"),
+                       return_outputs: bool = False) -> dict:
+    """Simulation RMS error of a model on the benchmark's official test signals.
+
+    Parameters
+    ----------
+    params : dict
+        The eight parameters (SI).
+    data : BenchmarkData
+        The benchmark data.
+    factor, substeps : int
+        See :class:`BoucWenSimulator`.
+    interpolation : str
+        Input reconstruction (:func:`fine_input`); ``chirp`` applies to the sine sweep only (the
+        multisine entry is then None).
+    periods : int
+        The multisine test set is one steady-state period: the periodic input is simulated from
+        rest for this many periods and the last is compared (the model forgets its initial state
+        within about 1500 samples).
+    simulator : BoucWenSimulator, optional
+        Reuse compiled functions (its ``factor`` and ``substeps`` win).
+    which : sequence of str
+        Test sets to simulate.
+    return_outputs : bool
+        Also return the simulated outputs (m) under ``"outputs"``.
+
+    Returns
+    -------
+    dict
+        ``{"multisine": rms_m, "sinesweep": rms_m}`` (m); the sweep is simulated from rest.
+    """
+    sim = simulator or BoucWenSimulator(factor, substeps, free=(), fs_Hz=data.fs_Hz)
+    L = sim.factor
+    out, sims = {}, {}
+    if "multisine" in which:
+        if interpolation == "chirp":
+            out["multisine"] = None
+        else:
+            P = data.u_multisine_N.size
+            fine = fine_input(data.u_multisine_N, L, interpolation, periodic=True,
+                              fs_Hz=data.fs_Hz)
+            yh = sim.simulate(sample_columns(fine, L, 0, periods * P, period=P), params)[-P:]
+            sims["multisine"] = yh
+            out["multisine"] = float(np.sqrt(np.mean((yh - data.y_multisine_m) ** 2)))
+    if "sinesweep" in which:
+        fine = fine_input(data.u_sinesweep_N, L, interpolation, periodic=False, fs_Hz=data.fs_Hz)
+        yh = sim.simulate(sample_columns(fine, L, 0, data.u_sinesweep_N.size), params)
+        sims["sinesweep"] = yh
+        out["sinesweep"] = float(np.sqrt(np.mean((yh - data.y_sinesweep_m) ** 2)))
+    if return_outputs:
+        out["outputs"] = sims
+    return out
+
+
+#: Problem-file key of each benchmark parameter.
+PROBLEM_KEYS = {"m": "mass_kg", "c": "damping_Ns_per_m", "k": "stiffness_N_per_m",
+                "alpha": "alpha_N_per_m", "beta": "beta", "gamma": "gamma", "delta": "delta",
+                "nu": "nu"}
+
+
+def default_problem_path() -> Path:
+    """``problems/boucwen_benchmark.toml`` of the repository."""
+    return _repo_root() / "problems" / "boucwen_benchmark.toml"
+
+
+def _settings_from_problem(problem) -> dict:
+    opts = dict(problem.identification.options)
+    inv = {v: k for k, v in PROBLEM_KEYS.items()}
+    free = tuple(inv[k] for k in problem.identification.fit)
+    if "beta" in free:
+        raise StudioError("beta cannot be estimated together with gamma and delta (only the "
+                          "products beta*gamma and beta*delta are identifiable); remove it from "
+                          "identification.fit", where=f"{problem.path}: identification.fit")
+    s = {"free": free,
+         "factor": int(opts.get("interpolation_factor", 10)),
+         "substeps": int(opts.get("substeps_per_point", 1)),
+         "interpolation": str(opts.get("interpolation", "fft")),
+         "transient": int(opts.get("transient_samples", 2048)),
+         "drop_periods": int(opts.get("drop_periods", 1)),
+         "split": float(opts.get("start_stiffness_split", 0.5)),
+         "gamma_rel": float(opts.get("start_gamma_times_y_rms", 0.5)),
+         "delta_rel": float(opts.get("start_delta_times_y_rms", 0.0)),
+         "max_nfev": int(opts.get("max_nfev", 60)),
+         "test_periods": int(opts.get("test_periods", 3))}
+    if s["interpolation"] not in INTERPOLATIONS or s["interpolation"] == "chirp":
+        raise StudioError(f"interpolation must be one of fft, linear, zoh, cubic; got "
+                          f"{s['interpolation']!r}", where=f"{problem.path}: identification")
+    if abs(problem.Ts_s * FS_HZ - 1.0) > 1e-9:
+        raise StudioError(f"control.period_s must be 1/750 s for the benchmark data, got "
+                          f"{problem.Ts_s!r}", where=f"{problem.path}: control.period_s")
+    if problem.hysteresis_model != "bouc-wen-x" or problem.linear.T_N_per_V != 1.0:
+        raise StudioError("the benchmark needs hysteresis model 'bouc-wen-x' and gain 1 (force "
+                          "input)", where=str(problem.path))
+    return s
+
+
+def run_benchmark(problem_path=None, data_path=None, study: bool = True,
+                  verbose: bool = False) -> dict:
+    """Identify the benchmark model and score it on the official test sets.
+
+    Steps: the data-driven start (:func:`linear_start` on the mean steady period, then
+    :func:`generic_start` with the problem file's ``[identification]`` start options and its
+    ``[hysteresis]`` ``beta`` (the normalisation) and ``nu``); the output-error fit
+    (:func:`fit_boucwen`);
+    the test-set RMS (:func:`simulate_test_sets`); and, if ``study``, the effect of the input
+    reconstruction.
+
+    Parameters
+    ----------
+    problem_path : str or os.PathLike, optional
+        Default :func:`default_problem_path`.
+    data_path : str or os.PathLike, optional
+        Default :func:`default_data_path`.
+    study : bool
+        Run the interpolation study (refits with linear and zero-order-hold inputs, and the test
+        sets under every reconstruction); it takes about three times the main fit.
+    verbose : bool
+        Print progress.
+
+    Returns
+    -------
+    dict
+        JSON-ready: ``params``, ``stderr`` (None for the normalised ``beta``), ``test_rms_m``,
+        ``wall_s`` (the main fit, including compilation), ``interpolation_study``,
+        ``published``, and details (``start``, ``linear_fit``, ``fit``, ``targets``...).
+    """
+    from studio.problem import load_problem
+
+    t_all = time.perf_counter()
+    ppath = Path(problem_path) if problem_path is not None else default_problem_path()
+    problem = load_problem(ppath)
+    s = _settings_from_problem(problem)
+    data = load_benchmark(data_path)
+    P = PERIOD_SAMPLES
+
+    def say(msg):
+        if verbose:
+            print(msg, flush=True)
+
+    t_fit = time.perf_counter()
+    Y = data.y_train_m.reshape(-1, P)[s["drop_periods"]:]
+    ybar = Y.mean(axis=0)
+    lin = linear_start(data.u_train_N[:P], ybar, data.fs_Hz)
+    hp = problem.hysteresis_params
+    start = generic_start(lin, float(np.std(ybar)), split=s["split"], gamma_rel=s["gamma_rel"],
+                          delta_rel=s["delta_rel"], nu=hp["nu"])
+    if hp["beta"] != 1.0:
+        # Another normalisation: the same model with gamma, delta divided by beta.
+        start.update(beta=hp["beta"], gamma=start["gamma"] / hp["beta"],
+                     delta=start["delta"] / hp["beta"])
+    say(f"linear fit {lin}; start {start}")
+    sim = BoucWenSimulator(s["factor"], s["substeps"], s["free"], data.fs_Hz)
+    fit = fit_boucwen(data.u_train_N, data.y_train_m, P, s["drop_periods"], start=start,
+                      factor=s["factor"], substeps=s["substeps"],
+                      interpolation=s["interpolation"], transient=s["transient"],
+                      free=s["free"], fs_Hz=data.fs_Hz, max_nfev=s["max_nfev"], simulator=sim,
+                      verbose=verbose)
+    wall_fit = time.perf_counter() - t_fit
+    say(f"fit {fit.params} in {wall_fit:.1f} s")
+
+    test_sim = BoucWenSimulator(s["factor"], s["substeps"], (), data.fs_Hz)
+    test = simulate_test_sets(fit.params, data, interpolation=s["interpolation"],
+                              periods=s["test_periods"], simulator=test_sim)
+    say(f"test RMS {test}")
+    # The fit compares one simulated period after a short transient; check that the state had
+    # indeed been forgotten by comparing with a simulation one period longer.
+    fine = fine_input(data.u_train_N[:P], s["factor"], s["interpolation"], periodic=True)
+    y_long = test_sim.simulate(sample_columns(fine, s["factor"], P - s["transient"],
+                                              s["transient"] + 2 * P, period=P), fit.params)
+    transient_err = float(np.max(np.abs(y_long[-P:] - y_long[s["transient"]:s["transient"] + P])))
+
+    result = {
+        "benchmark": "Hysteretic benchmark with a dynamic nonlinearity (Noel and Schoukens "
+                     "2016), Bouc-Wen oscillator",
+        "problem": str(ppath),
+        "data": str(data.path),
+        "params": {k: float(fit.params[k]) for k in PARAM_NAMES},
+        "stderr": {k: fit.stderr[k] for k in PARAM_NAMES},
+        "normalisation": "beta is fixed at 1: only beta*gamma and beta*delta are identifiable, "
+                         "so gamma and delta are those products (N^(1-nu)/m); stderr of beta "
+                         "is null",
+        "test_rms_m": test,
+        "wall_s": wall_fit,
+        "start": fit.start,
+        "linear_fit": lin,
+        "fit": {"rms_vs_mean_of_steady_periods_m": fit.rms_m,
+                "residual_std_all_steady_samples_m": fit.residual_std_m,
+                "noise_std_between_periods_m": fit.noise_std_m,
+                "transient_check_max_m": transient_err,
+                "simulations": fit.nfev, "sensitivity_simulations": fit.njev,
+                "cpu_s": fit.cpu_s, "residual_autocorrelation_lag1_3": fit.residual_acf,
+                "stderr_basis": "Gauss-Newton covariance sigma^2 (J^T J)^-1 over every steady "
+                                "sample, sigma^2 from the residual; assumes white noise",
+                "message": fit.message, "free": list(s["free"]), **fit.settings},
+        "published": dict(PUBLISHED_RMS_M),
+        "targets": {"multisine_m": 1e-6, "sinesweep_m": 3e-6, "fit_wall_s": 60.0},
+    }
+    result["targets_met"] = {
+        "multisine": test["multisine"] < 1e-6, "sinesweep": test["sinesweep"] < 3e-6,
+        "fit_wall": wall_fit < 60.0}
+    if study:
+        result["interpolation_study"] = interpolation_study(fit, data, s, sim, test_sim, say)
+    result["total_wall_s"] = time.perf_counter() - t_all
+    return result
+
+
+def interpolation_study(fit: BoucWenFit, data: BenchmarkData, settings: dict,
+                        sim: BoucWenSimulator, test_sim: BoucWenSimulator, say=print) -> dict:
+    """How much the reconstruction of the input between samples matters, measured.
+
+    Parameters
+    ----------
+    fit : BoucWenFit
+        The main fit (its interpolation is the reference, normally ``fft``).
+    data : BenchmarkData
+    settings : dict
+        Fit settings (factor, substeps, transient, drop_periods, free, max_nfev, test_periods).
+    sim, test_sim : BoucWenSimulator
+        Compiled simulators (with and without sensitivities) to reuse.
+    say : callable
+        Progress printer.
+
+    Returns
+    -------
+    dict
+        ``same_params``: test RMS (m) of the fitted model when only the test inputs are
+        reconstructed differently; ``refit``: for ``linear`` and ``zoh``, the model refitted
+        with that reconstruction of the training input (warm-started from the main fit) and
+        scored with the same reconstruction of the test inputs -- the end-to-end effect;
+        ``factor``: multisine test RMS of the fitted model for other numbers of fine points per
+        sample.
+    """
+    s = settings
+    same = {}
+    for method in ("fft", "chirp", "cubic", "linear", "zoh"):
+        same[method] = simulate_test_sets(fit.params, data, interpolation=method,
+                                          periods=s["test_periods"], simulator=test_sim)
+    say(f"same parameters, other test-input reconstructions: {same}")
+    refit = {}
+    for method in ("linear", "zoh"):
+        f2 = fit_boucwen(data.u_train_N, data.y_train_m, PERIOD_SAMPLES, s["drop_periods"],
+                         start=fit.params, factor=s["factor"], substeps=s["substeps"],
+                         interpolation=method, transient=s["transient"], free=s["free"],
+                         fs_Hz=data.fs_Hz, max_nfev=s["max_nfev"], simulator=sim)
+        refit[method] = {
+            "params": {k: float(f2.params[k]) for k in PARAM_NAMES},
+            "train_rms_vs_mean_m": f2.rms_m,
+            "message": f2.message,
+            "test_rms_m": simulate_test_sets(f2.params, data, interpolation=method,
+                                             periods=s["test_periods"], simulator=test_sim),
+            "wall_s": f2.wall_s,
+        }
+        say(f"refit with {method} input: {refit[method]}")
+    factors = {}
+    for L in (2, 5, 20):
+        if L == s["factor"]:
+            continue
+        factors[str(L)] = simulate_test_sets(
+            fit.params, data, factor=L, substeps=s["substeps"], interpolation="fft",
+            periods=s["test_periods"], which=("multisine",))["multisine"]
+    factors[str(s["factor"])] = same["fft"]["multisine"]
+    say(f"multisine test RMS against fine points per sample: {factors}")
+    return {
+        "description": "test RMS (m) by reconstruction of the input between the 750 Hz "
+                       "samples: fft (band-limited, exact for the periodic multisines; "
+                       "linear-prediction padding for the sweep), chirp (a linear sweep fitted "
+                       "to the samples, sweep only), cubic spline, linear (first-order hold), "
+                       "zoh (zero-order hold)",
+        "fit_interpolation": fit.settings.get("interpolation"),
+        "same_params": same,
+        "refit": refit,
+        "multisine_rms_by_factor_m": dict(sorted(factors.items(), key=lambda kv: int(kv[0]))),
+    }

@@ -53,6 +53,7 @@ from studio.identify.model import (
     OutputError,
     _cost_window,
     covariance_report,
+    default_substeps,
     make_plant,
     resolve_fit,
     with_params,
@@ -129,34 +130,48 @@ def _hysteresis_paths(hyst, w: np.ndarray, ph: np.ndarray, substeps: int = 4,
     """
     nq = hyst.n_state
     G = ph.shape[1]
-    # One SX function advancing all G parameter sets at once, accumulated over the path: one
-    # compiled call per sample instead of G (measured 9 s -> well under 1 s on the real record).
-    q = ca.SX.sym("q", nq, G)
+    q = ca.SX.sym("q", nq)
     dw = ca.SX.sym("dw")
-    p = ca.SX.sym("p", len(hyst.param_names), G)
-    cols = []
-    for g in range(G):
-        qn = q[:, g]
-        for _ in range(substeps):
-            qn = hyst.advance(qn, dw / substeps, p[:, g])
-        cols.append(qn)
-    adv = compile_function(ca.Function("eqerr_adv", [q, dw, p], [ca.horzcat(*cols)]), jit)
-    # Split long moves (the real record's voltage jumps by 87 V in one sample, its displacement
-    # by 11 um) so that no RK4 step of the w-domain model exceeds a 2000th of the path's range:
-    # a grid point with a short spatial period would otherwise blow up there.
-    dw_all = np.diff(w)
-    dw_max = max(float(np.ptp(w)) / 2000.0, 1e-300)
-    pieces = np.maximum(1, np.ceil(np.abs(dw_all) / dw_max).astype(int))
-    dw_fine = np.repeat(dw_all / pieces, pieces)
-    ends = np.cumsum(pieces) - 1  # index in the fine path of each original sample (after 0)
-    Nf = dw_fine.size
-    acc = adv.mapaccum("eqerr_path", Nf)
+    p = ca.SX.sym("p", len(hyst.param_names))
+    qn = q
+    for _ in range(substeps):
+        qn = hyst.advance(qn, dw / substeps, p)
+    adv = compile_function(ca.Function("eqerr_adv", [q, dw, p], [qn]), jit).map(G)
+    # The model is rate-independent: the state depends on the path only.  Regroup the samples
+    # into moves of about a 500th of the path's range in one direction (splitting longer ones:
+    # the real record's displacement jumps by 11 um in one sample), advance the state move by
+    # move, and interpolate it at the samples in travelled distance.  The real record's 20000
+    # samples become about 4000 moves, and no RK4 step is too long for a short spatial period.
+    dw_all = np.diff(np.asarray(w, float))
+    dw_max = max(float(np.ptp(w)) / 500.0, 1e-300)
+    moves = []
+    acc_dw = 0.0
+    for k, d in enumerate(dw_all):
+        if acc_dw != 0.0 and (np.sign(d) != np.sign(acc_dw) and d != 0.0):
+            moves.append(acc_dw)
+            acc_dw = 0.0
+        acc_dw += d
+        if abs(acc_dw) >= dw_max:
+            n_split = int(np.ceil(abs(acc_dw) / dw_max))
+            moves.extend([acc_dw / n_split] * n_split)
+            acc_dw = 0.0
+    moves.append(acc_dw)
+    moves = np.asarray(moves)
+    Nm = moves.size
+    acc = adv.mapaccum("eqerr_path", Nm)
     q0 = np.full((nq, G), 1e-300)  # see OutputError.z0: keeps d|q|^n/dn finite at q = 0
-    out = np.asarray(acc(q0, dw_fine[None, :], ph))
-    # out: nq x (G * Nf), block k (columns k*G .. k*G+G-1) holds step k of every set
-    out = out.reshape(nq, Nf, G).transpose(2, 1, 0)[:, ends, :]
-    first = np.zeros((G, 1, nq))
-    return np.concatenate([first, out], axis=1)
+    out = np.asarray(acc(q0, moves[None, :], ph))
+    # out: nq x (Nm * G), block m (columns m*G .. m*G+G-1) holds the state after move m
+    Qm = np.concatenate([q0.T[:, None, :], out.reshape(nq, Nm, G).transpose(2, 1, 0)], axis=1)
+    # Interpolate in travelled distance within the move each sample belongs to.
+    travel_m = np.concatenate([[0.0], np.cumsum(np.abs(moves))])
+    travel_s = np.concatenate([[0.0], np.cumsum(np.abs(dw_all))])
+    res = np.empty((G, w.size, nq))
+    res[:, 0, :] = 0.0
+    for j in range(nq):
+        for g in range(G):
+            res[g, 1:, j] = np.interp(travel_s[1:], travel_m, Qm[g, :, j])
+    return res
 
 
 def _grid(model: str, start: dict, grid_names: list[str], n: int) -> list[dict]:
@@ -539,8 +554,8 @@ class LeastSquares:
             candidates[key] = dict(vals, **dict(zip(fit, np.clip(pf, lo_b, hi_b))))
 
         # The sub-steps must be stable for every candidate start (the fastest pole).
-        substeps = self.substeps or max(with_params(plant, {k: v for k, v in c.items()})
-                                        .substeps_for(record.Ts_s) for c in candidates.values())
+        substeps = self.substeps or max(default_substeps(with_params(plant, c), record.Ts_s)
+                                        for c in candidates.values())
         oe = OutputError(plant, record, fit, skip_s=self.skip_s,
                          estimate_initial_state=self.estimate_initial_state,
                          substeps=substeps, jit=self.jit)

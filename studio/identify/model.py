@@ -62,6 +62,7 @@ __all__ = [
     "make_plant",
     "default_hysteresis_params",
     "quasi_static_mechanics",
+    "default_substeps",
     "compile_function",
     "NOT_IDENTIFIABLE_CORRELATION",
     "NOT_IDENTIFIABLE_SV",
@@ -224,31 +225,40 @@ def with_params(plant: Plant, values: dict) -> Plant:
     return Plant(lin, hyst, sign_eps=plant.sign_eps)
 
 
-def quasi_static_mechanics(K_N_per_m: float, Ts_s: float, tau_fraction: float = 0.25) -> dict:
-    """Mass and damping that make the mechanics quasi-static at a sampling step.
+def quasi_static_mechanics(K_N_per_m: float, tau_s: float = 2e-4) -> dict:
+    """Mass and damping that make the mechanics quasi-static (a lag of ``1.5 tau_s``).
 
     A real actuator's mechanics can be far faster than the sampling (the 5 kHz record of a piezo
     stack is quasi-static); the plant equation still needs ``M > 0``.  This places two real poles
-    at ``1 / tau`` and ``10 / tau`` with ``tau = tau_fraction Ts``:
-    ``M = K tau^2 / 10``, ``D = 1.1 K tau``.  The lag is about ``1.1 tau``; the plant's
-    exponential integrator is exact for the linear part, so a small ``tau`` costs nothing.
+    at ``1 / tau`` and ``2 / tau``: ``M = K tau^2 / 2``, ``D = 1.5 K tau``.
+
+    Why not faster: the plant's integrator is exact for the linear part but couples the
+    displacement-driven hysteretic force explicitly (predictor-corrector per sub-step).  When the
+    mechanics settle within one sub-step and the hysteretic stiffness exceeds ``K`` (the real
+    stage's Dahl fit does), that coupling is unstable; measured on the real record.  With the
+    slower pole at ``1 / tau`` and sub-steps of ``tau / 4`` (see :class:`OutputError`) it is not,
+    and the lag (0.3 ms at 2e-4 s, a 1.9 mrad phase at 1 Hz) is well below the fit errors.
 
     Parameters
     ----------
     K_N_per_m : float
         Stiffness, N/m.
-    Ts_s : float
-        Sampling step, s.
-    tau_fraction : float
-        Time constant ``tau`` of the slower pole as a fraction of ``Ts_s``.
+    tau_s : float
+        Time constant of the slower pole, s.
 
     Returns
     -------
     dict
         ``{"M_kg": ..., "D_Ns_per_m": ...}``.
     """
-    tau = tau_fraction * Ts_s
-    return {"M_kg": K_N_per_m * tau ** 2 / 10.0, "D_Ns_per_m": 1.1 * K_N_per_m * tau}
+    return {"M_kg": K_N_per_m * tau_s ** 2 / 2.0, "D_Ns_per_m": 1.5 * K_N_per_m * tau_s}
+
+
+def default_substeps(plant: Plant, Ts_s: float) -> int:
+    """Sub-steps per sample: the plant's own rule, and at most a quarter of the slower pole's
+    time constant (see :func:`quasi_static_mechanics` for why)."""
+    slow = float(np.min(np.abs(plant.linear.poles_rad_per_s)))
+    return max(plant.substeps_for(Ts_s), int(math.ceil(4.0 * Ts_s * slow - 1e-9)))
 
 
 # -- compiled CasADi functions -----------------------------------------------------------------
@@ -533,7 +543,8 @@ class OutputError:
     estimate_initial_state : bool
         Also estimate ``[offset_m, q_1..q_nq]`` (see the module notes).
     substeps : int, optional
-        RK4 sub-steps per sample; by default ``plant.substeps_for(Ts)`` at its parameter values.
+        Integrator sub-steps per sample; by default :func:`default_substeps` at the plant's
+        parameter values.
     jit : "auto" or bool
         Compile the step functions (see :func:`compile_function`).
     """
@@ -559,7 +570,7 @@ class OutputError:
         self.estimate_initial_state = bool(estimate_initial_state)
         self.ic_names = (["offset_m"] + [f"q{j + 1}" for j in range(self.nq)]
                          if self.estimate_initial_state else [])
-        self.substeps = int(substeps) if substeps else plant.substeps_for(self.Ts)
+        self.substeps = int(substeps) if substeps else default_substeps(plant, self.Ts)
         self.jit = jit
         self._step = None
         self._sim = None

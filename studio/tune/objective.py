@@ -154,8 +154,63 @@ class TuningObjective:
         E = ca.reshape(ca.repmat(ca.DM(r[None, :]), 1, S) - out[0, :], n, S)
         J = ca.sqrt(ca.sum1(E ** 2) / n).T
         self._f = ca.Function("tuning_cost", [z], [J], ["z"], ["rms_m"])
-        self._fj = ca.Function("tuning_cost_jac", [z], [J, ca.jacobian(J, z)], ["z"],
-                               ["rms_m", "drms_dz"])
+        # forward sensitivities of the loop w.r.t. the controller parameters, propagated step by
+        # step in one compiled function: exact derivatives at (1 + n_params) times the cost of a
+        # simulation, instead of CasADi's generic derivative of the mapped horizon, which
+        # falls back to its virtual machine for the compiled step
+        npc = len(self.controller.param_names)
+        nw = self.loop.n_state
+        ws = ca.SX.sym("w", nw)
+        Sw = ca.SX.sym("Sw", nw, npc)
+        ins = step.sx_in()
+        w_next, out = step.call([ws] + ins[1:])
+        pc_s = ins[5]
+        Jw = ca.jacobian(w_next, ws)
+        Jp = ca.jacobian(w_next, pc_s)
+        Sw_next = Jw @ Sw + Jp
+        Sx = ca.jacobian(out[0], ws) @ Sw  # x_k does not depend on p directly
+        g = ca.Function("loop_sens_sx", [ws, Sw] + ins[1:],
+                        [ca.vertcat(w_next, ca.vec(Sw_next)), ca.vertcat(out[0], Sx.T)])
+        aug = ca.SX.sym("w_aug", nw * (1 + npc))
+        res = g.call([aug[:nw], ca.reshape(aug[nw:], nw, npc)] + ins[1:])
+        sens = jit_function("loop_sens_c", [aug] + ins[1:], res, self.jit)
+        self._sens = sens.mapaccum("loop_sens", n)
+        self._sens_map = self._sens.map(S, "thread", 2) if S > 1 else self._sens
+        self._n, self._S, self._npc, self._nw = n, S, npc, nw
+        self._data = (w0, rc, noise, dither, pp, r)
+
+    def _pc_and_dpc(self, z):
+        """Controller parameter vector at ``z`` and its Jacobian d p_c / d z."""
+        pvec = self.controller.param_vector().astype(float)
+        dp = np.zeros((len(pvec), len(z)))
+        vals = self.scaling.to_params(z)
+        for i, name in enumerate(self.scaling.names):
+            j = self.controller.param_names.index(name)
+            pvec[j] = vals[name]
+            dp[j, i] = vals[name] * np.log(10.0) if self.scaling.log[i] else 1.0
+        return pvec, dp
+
+    def value_and_jacobian(self, z):
+        """RMS error per scenario (m) and its Jacobian w.r.t. the optimiser variables."""
+        if self._f is None:
+            self._setup()
+        self.evaluations += 1
+        z = np.asarray(z, float)
+        w0, rc, noise, dither, pp, r = self._data
+        n, S, npc, nw = self._n, self._S, self._npc, self._nw
+        pc, dpc = self._pc_and_dpc(z)
+        a0 = np.concatenate([w0, np.zeros(nw * npc)])
+        args = [np.tile(a0[:, None], (1, S)), np.tile(rc[None, :], (1, S)),
+                np.tile(noise[None, :], (1, S)), np.tile(dither, (1, S)), pp,
+                np.tile(pc[:, None], (1, S))]
+        _, out = self._sens_map(*args)
+        out = np.array(out).reshape(1 + npc, S, n)
+        x = out[0]
+        Sx = out[1:].transpose(1, 2, 0)  # (S, n, npc)
+        e = r[None, :] - x
+        J = np.sqrt(np.mean(e ** 2, axis=1))
+        dJ_dp = -np.einsum("sn,snp->sp", e, Sx) / n / np.maximum(J[:, None], 1e-300)
+        return J, dJ_dp @ dpc
 
     def value(self, z) -> np.ndarray:
         """RMS error per scenario, m."""
@@ -163,14 +218,6 @@ class TuningObjective:
             self._setup()
         self.evaluations += 1
         return np.array(self._f(np.asarray(z, float))).ravel()
-
-    def value_and_jacobian(self, z):
-        """RMS error per scenario (m) and its Jacobian w.r.t. the optimiser variables."""
-        if self._fj is None:
-            self._setup()
-        self.evaluations += 1
-        J, dJ = self._fj(np.asarray(z, float))
-        return np.array(J).ravel(), np.array(dJ)
 
     def batch(self, Z: np.ndarray) -> np.ndarray:
         """RMS per (particle, scenario) for a batch ``Z`` of shape (n_points, n_z), one mapped call."""

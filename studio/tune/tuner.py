@@ -219,9 +219,21 @@ def tune(problem, name: str, *, filter_order: int | None = None, objective: str 
         best.message += f" (filter order chosen by enumeration over {list(FILTER_ORDERS)})"
         return best
 
-    t0 = time.perf_counter()
     options = {"filter_order": filter_order} if imc_family else {}
-    controller = build_controller(problem, name, **options)
+    return tune_factory(problem, lambda params=None: build_controller(problem, name, params,
+                                                                       **options),
+                        name, options, objective=objective, optimizer=optimizer, seed=seed,
+                        horizon_s=horizon_s, max_iter=max_iter, executor=executor,
+                        progress=progress, jit=jit)
+
+
+def tune_factory(problem, factory, name: str, options: dict, *, objective: str = "worst",
+                 optimizer: str = "gradient", seed: int | None = None,
+                 horizon_s: float | None = None, max_iter: int | None = None, executor=None,
+                 progress: bool = False, jit: bool = True) -> TuneResult:
+    """Tune the controller made by ``factory(params) -> Controller`` (see :func:`tune`)."""
+    t0 = time.perf_counter()
+    controller = factory()
     bounds = controller.tunable()
     history: list = []
     scenarios = problem.scenarios()
@@ -240,11 +252,10 @@ def tune(problem, name: str, *, filter_order: int | None = None, objective: str 
                 z, converged, message = _pso(obj, z0, objective, max_iter or 60, seed, history,
                                              progress)
         except RuntimeError as exc:
-            raise SolverError(f"tuning {name}: CasADi evaluation failed ({str(exc).splitlines()[-1]})") \
-                from None
+            raise SolverError(f"tuning {name}: CasADi evaluation failed "
+                              f"({str(exc).splitlines()[-1]})") from None
         evaluations = obj.evaluations
-        tuned = scaling.to_params(z)
-        controller = build_controller(problem, name, tuned, **options)
+        controller = factory(scaling.to_params(z))
     ev = evaluate(problem, controller, scenarios, executor)
     margins = _margins(problem, controller)
     cons = {"max_saturation_fraction": MAX_SATURATION_FRACTION,

@@ -1,0 +1,59 @@
+"""The tuning objective: its value equals an independent simulation, its exact derivatives match
+finite differences, and the parameter scaling round-trips."""
+
+import numpy as np
+import pytest
+
+from studio.simulate import simulate
+from studio.tune.objective import Scaling, TuningObjective
+
+
+def test_scaling_round_trip():
+    sc = Scaling.from_bounds({"a": (1e-3, 1e3), "b": (-1.0, 2.0)})
+    assert list(sc.log) == [True, False]
+    params = {"a": 0.5, "b": -0.25}
+    back = sc.to_params(sc.to_z(params))
+    assert back["a"] == pytest.approx(0.5, rel=1e-14) and back["b"] == pytest.approx(-0.25)
+    assert np.allclose(sc.z_lower, [-3, -1]) and np.allclose(sc.z_upper, [3, 2])
+
+
+def test_reversed_bounds_are_refused():
+    from studio.errors import DesignError
+
+    with pytest.raises(DesignError, match="reversed"):
+        Scaling.from_bounds({"a": (2.0, 1.0)})
+
+
+def test_objective_equals_simulation_rms(small_problem, pi_controller):
+    """With exact quantisers the objective is the RMS of the simulated nominal error."""
+    sc = Scaling.from_bounds(pi_controller.tunable())
+    obj = TuningObjective(small_problem, pi_controller, sc, small_problem.scenarios(),
+                          quantize="exact", jit=False)
+    J = obj.value(sc.to_z(pi_controller.params))
+    res = simulate(small_problem, pi_controller, scenarios=small_problem.scenarios())
+    rms = np.sqrt(np.mean((res.r_m[None, :] - res.x_m) ** 2, axis=1))
+    assert J.shape == (len(small_problem.scenarios()),)
+    np.testing.assert_allclose(J, rms, rtol=1e-10)
+
+
+def test_sensitivities_match_finite_differences(small_problem, pi_controller):
+    sc = Scaling.from_bounds(pi_controller.tunable())
+    obj = TuningObjective(small_problem, pi_controller, sc, small_problem.scenarios(), jit=False)
+    z = sc.to_z(pi_controller.params)
+    J, dJ = obj.value_and_jacobian(z)
+    np.testing.assert_allclose(J, obj.value(z), rtol=1e-12)
+    h = 1e-6
+    for i in range(len(z)):
+        dz = np.zeros_like(z)
+        dz[i] = h
+        fd = (obj.value(z + dz) - obj.value(z - dz)) / (2 * h)
+        np.testing.assert_allclose(dJ[:, i], fd, rtol=1e-4, atol=1e-6 * np.max(np.abs(fd)))
+
+
+def test_batch_equals_single_evaluations(small_problem, pi_controller):
+    sc = Scaling.from_bounds(pi_controller.tunable())
+    obj = TuningObjective(small_problem, pi_controller, sc, small_problem.scenarios(), jit=False)
+    Z = np.array([sc.to_z(pi_controller.params), sc.to_z(pi_controller.params) + 0.3])
+    B = obj.batch(Z)
+    for k in range(2):
+        np.testing.assert_allclose(B[k], obj.value(Z[k]), rtol=1e-12)
