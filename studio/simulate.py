@@ -251,7 +251,7 @@ class ClosedLoop:
     def horizon_function(self, n_samples: int) -> ca.Function:
         """``loop(w0, r[1xN], noise[1xN], dither[2xN], p_plant, p_ctrl) -> (w[.xN], out[4xN])``."""
         if n_samples not in self._horizon:
-            self._horizon[n_samples] = self.step_function().mapaccum("loop", n_samples)
+            self._horizon[n_samples] = horizon(self.step_function(), n_samples)
         return self._horizon[n_samples]
 
     def initial_state(self) -> np.ndarray:
@@ -286,6 +286,22 @@ class ClosedLoop:
         w = np.concatenate([w0, w[:, :, :-1]], axis=2)
         out = np.array(out).reshape(4, S, n).transpose(1, 0, 2)
         return w, out
+
+
+def horizon(step: ca.Function, n_samples: int, name: str = "loop") -> ca.Function:
+    """``step`` accumulated over ``n_samples`` with its parameter inputs held constant.
+
+    ``mapaccum`` maps every non-accumulated input column-wise over the horizon; a single column
+    is broadcast.  The wrapper fixes the parameter inputs (``p_plant``, ``p_ctrl``: the last two)
+    to one column each, so that mapping the horizon over scenarios (``map``) hands each scenario
+    its own column instead of cycling the scenario columns along the horizon.
+    """
+    acc = step.mapaccum(name, n_samples)
+    ins = [ca.MX.sym(step.name_in(i), step.size1_in(i), n_samples if i in (1, 2, 3) else 1)
+           for i in range(step.n_in())]
+    ins[0] = ca.MX.sym(step.name_in(0), step.size1_in(0))
+    return ca.Function(name, ins, acc.call(ins), [step.name_in(i) for i in range(step.n_in())],
+                       [step.name_out(i) for i in range(step.n_out())])
 
 
 def reference_for_controller(problem, controller: Controller, t_s: np.ndarray) -> np.ndarray:

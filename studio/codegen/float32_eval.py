@@ -197,9 +197,13 @@ class Float32Evaluator:
                 elif op == ca.OP_OUTPUT:
                     outs[o[0]][o[1]] = w[f[0]]
                 elif op in unary:
-                    w[o] = _F(f(w[a]))
+                    v = f(w[a])
+                    # Converting a value that already is a float32 scalar is an identity that
+                    # costs more than the operation itself; skip it.
+                    w[o] = v if type(v) is _F else _F(v)
                 else:
-                    w[o] = _F(f(w[a[0]], w[a[1]]))
+                    v = f(w[a[0]], w[a[1]])
+                    w[o] = v if type(v) is _F else _F(v)
         return outs
 
 

@@ -184,14 +184,28 @@ class ModelController:
                 u, xn = ev(x, r, y, p)
                 return u[0], xn
         else:
-            p = export.p.astype(float)
             self._cast = float
             self._x0 = export.state0.astype(float)
             self._u_min, self._u_max = export.u_min_V, export.u_max_V
+            # CasADi's buffer interface evaluates the same virtual machine as a call with DM
+            # arguments, without converting arguments and results on every step (a closed loop
+            # over a benchmark is 1e5 steps).
+            buf, run = fun.buffer()
+            args = {n: np.zeros(fun.nnz_in(n)) for n in ("state", "r", "y", "p")}
+            args["p"][:] = export.p
+            res = {n: np.zeros(fun.nnz_out(n)) for n in ("u", "state_next")}
+            for n, a in args.items():
+                buf.set_arg(fun.index_in(n), memoryview(a))
+            for n, a in res.items():
+                buf.set_res(fun.index_out(n), memoryview(a))
+            self._buffer = (buf, args, res)  # the buffer reads these arrays; keep them alive
 
             def evaluate(x, r, y):
-                u, xn = fun(x, r, y, p)
-                return float(u), np.array(xn, dtype=float).ravel()
+                args["state"][:] = x
+                args["r"][0] = r
+                args["y"][0] = y
+                run()
+                return float(res["u"][0]), res["state_next"].copy()
 
         self._evaluate = evaluate
         self._u_safe = self._cast(min(max(0.0, export.u_min_V), export.u_max_V))

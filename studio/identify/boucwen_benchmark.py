@@ -699,7 +699,11 @@ class BoucWenFit:
     params : dict
         The eight parameters (SI; ``beta = 1`` by normalisation, see the module notes).
     stderr : dict
-        Standard errors (same units); None for parameters not estimated.
+        Standard errors (same units); None for parameters not estimated.  With two or more
+        steady periods they account for coloured noise: the noise spectrum is estimated from the
+        period-to-period scatter (see :func:`_standard_errors`).
+    stderr_white : dict
+        The same under a white-noise assumption, for comparison.
     start : dict
         The start of the fit.
     rms_m : float
@@ -733,6 +737,7 @@ class BoucWenFit:
     wall_s: float
     cpu_s: float
     residual_acf: list
+    stderr_white: dict
     message: str
     settings: dict = field(default_factory=dict)
     history: list = field(default_factory=list)
@@ -745,6 +750,57 @@ def _periodic_sim_setup(u_period, factor, method, transient):
     # so this is the same as simulating the end of a previous period.
     cols = sample_columns(fine, factor, start=P - transient, count=transient + P, period=P)
     return cols
+
+
+def _standard_errors(J, r, Y, ybar, n_free: int, smooth_bins: int = 65):
+    """Asymptotic standard errors of an output-error fit to the mean of periodic records.
+
+    Parameters
+    ----------
+    J : numpy.ndarray, shape (P, n)
+        Jacobian of the simulated period with respect to the parameters.
+    r : numpy.ndarray, shape (P,)
+        Simulation minus mean period, m.
+    Y : numpy.ndarray, shape (n_periods, P)
+        The kept periods, m; ``ybar`` their mean.
+    n_free : int
+        Number of estimated parameters.
+    smooth_bins : int
+        Width of the moving average over frequency bins applied to the noise spectrum (each bin
+        alone has only ``n_periods - 1`` degrees of freedom).
+
+    Returns
+    -------
+    (numpy.ndarray, numpy.ndarray or None)
+        White-noise standard errors ``sqrt(diag(s^2 (n J^T J)^-1))`` with ``s^2`` from every
+        steady sample's residual; and the coloured-noise ("sandwich") ones
+        ``sqrt(diag(A^-1 B A^-1))``, ``A = J^T J``, ``B = J^T Cov(noise of the mean) J``, with the
+        covariance circulant (the records are periodic) and its spectrum estimated from
+        ``Y - ybar`` (None with a single period).  Model error is neglected in the second.
+    """
+    n_kept, P = Y.shape
+    A = J.T @ J
+    try:
+        Ainv = np.linalg.inv(A)
+    except np.linalg.LinAlgError:
+        nan = np.full(n_free, np.nan)
+        return nan, (nan if n_kept > 1 else None)
+    ssr_full = n_kept * float(np.sum(r ** 2)) + float(np.sum((Y - ybar) ** 2))
+    sigma2 = ssr_full / (n_kept * P - n_free)
+    se_white = np.sqrt(np.diag(sigma2 * Ainv / n_kept))
+    if n_kept < 2:
+        return se_white, None
+    D = np.fft.fft(Y - ybar, axis=1)
+    lam = np.sum(np.abs(D) ** 2, axis=0) / ((n_kept - 1) * P)  # noise spectrum per bin
+    if smooth_bins > 1:
+        h = smooth_bins // 2
+        ker = np.ones(2 * h + 1) / (2 * h + 1)
+        lam = np.convolve(np.concatenate([lam[-h:], lam, lam[:h]]), ker, mode="valid")
+    Jf = np.fft.fft(J, axis=0)
+    # a^T C b = (1/P) sum_k conj(A_k) lam_k B_k for a circulant C with spectrum lam; the mean of
+    # n_kept periods has 1/n_kept of the noise covariance.
+    B = np.real(Jf.conj().T @ (lam[:, None] * Jf)) / P / n_kept
+    return se_white, np.sqrt(np.diag(Ainv @ B @ Ainv))
 
 
 def fit_boucwen(u, y, period: int = PERIOD_SAMPLES, drop_periods: int = 1, *,
@@ -881,17 +937,13 @@ def fit_boucwen(u, y, period: int = PERIOD_SAMPLES, drop_periods: int = 1, *,
     # Every kept period carries the same model error r, so the full residual sum of squares is
     # n_kept |r|^2 + the period-to-period scatter; its Jacobian is J stacked n_kept times.
     ssr_full = n_kept * float(np.sum(r ** 2)) + float(np.sum((Y - ybar) ** 2))
-    dof = n_kept * P - len(free)
-    sigma2 = ssr_full / dof
-    try:
-        cov = sigma2 * np.linalg.inv(n_kept * (J.T @ J))
-        se = np.sqrt(np.diag(cov))
-    except np.linalg.LinAlgError:
-        se = np.full(len(free), np.nan)
+    se_white, se_colored = _standard_errors(J, r, Y, ybar, len(free))
+    se = se_colored if se_colored is not None else se_white
     stderr = {k: None for k in PARAM_NAMES}
     stderr.update({f: float(s) for f, s in zip(free, se)})
-    # The standard errors assume white noise; the residual's autocorrelation tells whether
-    # that holds (near 0 at lags >= 1 for white noise, +-1/sqrt(n) by chance).
+    stderr_white = {k: None for k in PARAM_NAMES}
+    stderr_white.update({f: float(s) for f, s in zip(free, se_white)})
+    # Whiteness of the residual (near 0 at lags >= 1 for white noise, +-1/sqrt(n) by chance).
     e = (Y - yh[transient:]).ravel()
     e = e - e.mean()
     acf = [float(np.dot(e[:-j], e[j:]) / np.dot(e, e)) for j in (1, 2, 3)]
@@ -899,6 +951,7 @@ def fit_boucwen(u, y, period: int = PERIOD_SAMPLES, drop_periods: int = 1, *,
                       noise_std_m=noise_std, residual_std_m=float(math.sqrt(ssr_full / (n_kept * P))),
                       nfev=counts["f"], njev=counts["j"] + 1, wall_s=time.perf_counter() - t0,
                       cpu_s=time.process_time() - c0, residual_acf=acf,
+                      stderr_white=stderr_white,
                       message=str(res.message),
                       settings={"interpolation": interpolation, "factor": factor,
                                 "substeps": substeps, "transient_samples": transient,
@@ -1101,8 +1154,11 @@ def run_benchmark(problem_path=None, data_path=None, study: bool = True,
                 "transient_check_max_m": transient_err,
                 "simulations": fit.nfev, "sensitivity_simulations": fit.njev,
                 "cpu_s": fit.cpu_s, "residual_autocorrelation_lag1_3": fit.residual_acf,
-                "stderr_basis": "Gauss-Newton covariance sigma^2 (J^T J)^-1 over every steady "
-                                "sample, sigma^2 from the residual; assumes white noise",
+                "stderr_basis": "asymptotic output-error covariance (J^T J)^-1 J^T C J "
+                                "(J^T J)^-1 with the noise covariance C of the mean period "
+                                "estimated from the period-to-period scatter (the noise is "
+                                "not white)",
+                "stderr_white_noise": {k: fit.stderr_white[k] for k in PARAM_NAMES},
                 "message": fit.message, "free": list(s["free"]), **fit.settings},
         "published": dict(PUBLISHED_RMS_M),
         "targets": {"multisine_m": 1e-6, "sinesweep_m": 3e-6, "fit_wall_s": 60.0},

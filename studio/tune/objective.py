@@ -20,6 +20,7 @@ import casadi as ca
 import numpy as np
 
 from studio.simulate import ClosedLoop, IOChain, noise_sequences, reference_for_controller
+from studio.simulate import horizon as loop_horizon
 from studio.errors import DesignError
 
 
@@ -137,7 +138,7 @@ class TuningObjective:
         pp = np.stack([plant.param_vector(s) for s in self.scenarios], axis=1)
         step = self.loop.step_function()
         step_c = jit_function("loop_step_c", step.sx_in(), step.call(step.sx_in()), self.jit)
-        horizon = step_c.mapaccum("loop", n)
+        horizon = loop_horizon(step_c, n)
         z = ca.MX.sym("z", len(self.scaling.names))
         pvec = self.controller.param_vector()
         entries = [ca.MX(float(v)) for v in pvec]
@@ -174,7 +175,7 @@ class TuningObjective:
         aug = ca.SX.sym("w_aug", nw * (1 + npc))
         res = g.call([aug[:nw], ca.reshape(aug[nw:], nw, npc)] + ins[1:])
         sens = jit_function("loop_sens_c", [aug] + ins[1:], res, self.jit)
-        self._sens = sens.mapaccum("loop_sens", n)
+        self._sens = loop_horizon(sens, n, "loop_sens")
         self._sens_map = self._sens.map(S, "thread", 2) if S > 1 else self._sens
         self._n, self._S, self._npc, self._nw = n, S, npc, nw
         self._data = (w0, rc, noise, dither, pp, r)

@@ -37,6 +37,10 @@ def context(delay=1, u_min=-20.0, u_max=100.0):
 
 
 # -- independent references ---------------------------------------------------------------
+# Everything stays in state space: python-control's c2d of a *transfer function* goes through
+# ss2tf, whose numerator for this stage (coefficients ~1e-10 against a denominator ~1) loses
+# about 8 digits by cancellation (DC gain off by 6e-8), too coarse for a 1e-8 comparison near
+# the IMC's integrator.
 def ref_q(lam, n, beta=None):
     """Q = f / Gm with python-control, Tustin-discretised."""
     den = np.array([1.0])
@@ -45,13 +49,15 @@ def ref_q(lam, n, beta=None):
     num = np.array([M, D, K])
     if beta is not None:
         num = np.polymul(num, [beta, 1.0])
-    return control.c2d(control.tf(num, T * den), TS, "tustin")
+    return control.c2d(control.ss(control.tf(num, T * den)), TS, "tustin")
 
 
 def ref_model(delay):
     """ZOH model of the stage followed by ``delay`` samples."""
-    g = control.c2d(control.tf([T], [M, D, K]), TS, "zoh")
-    return g * control.tf([1.0], [1.0] + [0.0] * delay, TS) if delay else g
+    g = control.c2d(control.ss(control.tf([T], [M, D, K])), TS, "zoh")
+    if not delay:
+        return g
+    return g * control.ss(control.tf([1.0], [1.0] + [0.0] * delay, TS))
 
 
 def freq(sys, f_hz):

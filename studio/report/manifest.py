@@ -1,0 +1,238 @@
+"""Provenance of a report: versions, platform, commit, seeds, wall times and result hashes.
+
+Numeric-result hash
+-------------------
+Two runs of the same problem with the same code must be recognisable as giving the same numbers,
+while wall times, temporary paths and the last bits of floating point may differ.  The hash is
+therefore taken over a canonical form of the results:
+
+- keys sorted, no whitespace (``json.dumps(..., sort_keys=True, separators=(",", ":"))``);
+- every float written with 12 significant digits (``format(v, ".12g")``, ``-0`` as ``0``): the
+  results' own accuracy is far coarser (an RMS error of a few nm is known to 1e-6 at best),
+  and 12 digits absorb the 1e-15 relative differences that a changed summation order or a
+  vectorised library call may cause, while any real change of a result shows;
+- NaN and infinities as the strings ``"nan"``, ``"inf"``, ``"-inf"``; integers as integers,
+  booleans as booleans; strings are kept (they name things) except those dropped below;
+- timing keys (:data:`TIMING_KEYS`: wall times, compile and solve times) are dropped, and so are
+  the keys of :data:`VOLATILE_KEYS` (file paths, compiler command lines and their messages),
+  which depend on where and when a run happened, not on what it computed.
+
+The hash is ``sha256`` of the UTF-8 bytes of that JSON text, hex-encoded.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.metadata
+import json
+import math
+import platform
+import sys
+from pathlib import Path
+
+import numpy as np
+
+#: significant digits of floats in the canonical form (see the module docstring)
+SIGNIFICANT_DIGITS = 12
+
+#: keys whose values are durations of the run, not results (dropped before hashing)
+TIMING_KEYS = frozenset({"wall_s", "compile_s", "solve_s", "total_wall_s", "elapsed_s",
+                         "duration_wall_s", "build_s", "verify_s"})
+
+#: keys whose values depend on the machine or the moment, not on the computation
+VOLATILE_KEYS = frozenset({"out_dir", "files", "library", "command", "stderr", "stdout",
+                           "path", "paths", "build_dir", "cache_dir", "finished_utc",
+                           "started_utc", "tool", "compiler_version"})
+
+#: packages whose versions a manifest lists
+PACKAGES = ("casadi", "numpy", "scipy", "control", "cvxpy", "matplotlib", "rich")
+
+
+def canonical(obj):
+    """The canonical form of a JSON-like tree (see the module docstring).
+
+    Parameters
+    ----------
+    obj : dict, list, tuple, numpy array, float, int, bool, str or None
+        The tree (floats in any unit).
+
+    Returns
+    -------
+    object
+        The same tree with floats replaced by 12-significant-digit strings, numpy types by Python
+        ones, and timing and volatile keys removed.
+    """
+    if isinstance(obj, dict):
+        return {str(k): canonical(v) for k, v in obj.items()
+                if str(k) not in TIMING_KEYS and str(k) not in VOLATILE_KEYS}
+    if isinstance(obj, (list, tuple)):
+        return [canonical(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return canonical(obj.tolist())
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        v = float(obj)
+        if math.isnan(v):
+            return "nan"
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        if v == 0.0:
+            return "0"  # -0.0 and 0.0 are the same result
+        return format(v, f".{SIGNIFICANT_DIGITS}g")
+    return obj
+
+
+def canonical_json(obj) -> str:
+    """``json.dumps`` of :func:`canonical` with sorted keys and no whitespace."""
+    return json.dumps(canonical(obj), sort_keys=True, separators=(",", ":"), ensure_ascii=True)
+
+
+def numeric_hash(obj) -> str:
+    """sha256 (hex) of :func:`canonical_json` of ``obj``: equal for runs with equal results."""
+    return hashlib.sha256(canonical_json(obj).encode("utf-8")).hexdigest()
+
+
+def columns_hash(columns: dict) -> str:
+    """:func:`numeric_hash` of named columns (name -> 1-D array), e.g. a time-series CSV."""
+    return numeric_hash({k: np.asarray(v, float).ravel() for k, v in columns.items()})
+
+
+def file_sha256(path) -> str:
+    """sha256 (hex) of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def package_versions(packages=PACKAGES) -> dict:
+    """Installed versions of ``packages`` (None when one is not installed) and of Python."""
+    out = {}
+    for name in packages:
+        try:
+            out[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            out[name] = None
+    out["python"] = platform.python_version()
+    return out
+
+
+def platform_info() -> dict:
+    """Operating system, machine and Python implementation of this run."""
+    return {"system": platform.system(), "release": platform.release(),
+            "machine": platform.machine(), "platform": platform.platform(),
+            "python_implementation": platform.python_implementation(),
+            "executable": sys.executable}
+
+
+def git_commit(start: str | Path | None = None) -> str | None:
+    """The commit checked out in the git work tree holding ``start`` (default: this package).
+
+    Reads ``.git/HEAD`` and the ref it names (loose or packed) directly, so no ``git``
+    executable is needed.
+
+    Returns
+    -------
+    str or None
+        The 40-hex-digit commit, or None outside a git checkout (e.g. an installed wheel).
+    """
+    here = Path(start) if start is not None else Path(__file__).resolve().parent
+    here = here.resolve()
+    for d in [here, *here.parents]:
+        git = d / ".git"
+        if git.is_file():  # a worktree or submodule: "gitdir: <path>"
+            text = git.read_text().strip()
+            if text.startswith("gitdir:"):
+                git = (d / text.split(":", 1)[1].strip()).resolve()
+        if not git.is_dir():
+            continue
+        try:
+            head = (git / "HEAD").read_text().strip()
+        except OSError:
+            return None
+        if not head.startswith("ref:"):
+            return head if _is_sha(head) else None
+        ref = head.split(":", 1)[1].strip()
+        common = git
+        if (git / "commondir").is_file():
+            common = (git / (git / "commondir").read_text().strip()).resolve()
+        for base in (git, common):
+            loose = base / ref
+            if loose.is_file():
+                sha = loose.read_text().strip()
+                return sha if _is_sha(sha) else None
+        packed = common / "packed-refs"
+        if packed.is_file():
+            for line in packed.read_text().splitlines():
+                parts = line.split()
+                if len(parts) == 2 and parts[1] == ref and _is_sha(parts[0]):
+                    return parts[0]
+        return None  # a branch without commits yet
+    return None
+
+
+def _is_sha(text: str) -> bool:
+    return len(text) == 40 and all(c in "0123456789abcdef" for c in text.lower())
+
+
+def build_manifest(*, problem, stages: list[dict], total_wall_s: float, results: dict,
+                   timeseries: dict, seeds: dict, options: dict, cache_dir: str | None,
+                   finished_utc: str) -> dict:
+    """The ``manifest.json`` document of a report.
+
+    Parameters
+    ----------
+    problem : studio.problem.Problem
+        The problem the report is about.
+    stages : list of dict
+        One entry per stage: ``name``, ``key`` (cache key), ``cached`` (bool), ``wall_s`` (s).
+    total_wall_s : float
+        Wall time of the whole run, s.
+    results : dict
+        The numeric results (``results.json``); hashed as a whole and per top-level section.
+    timeseries : dict
+        File name -> column dict (name -> array) of each CSV written; hashed per file.
+    seeds : dict
+        Every seed used, by purpose.
+    options : dict
+        The flow options of the run.
+    cache_dir : str or None
+        Where stage results are cached (None: caching off).
+    finished_utc : str
+        ISO 8601 time the run finished (UTC).
+
+    Returns
+    -------
+    dict
+        JSON-ready manifest.
+    """
+    from studio import __version__
+
+    return {
+        "format": "piezo-studio/report-manifest/1",
+        "studio_version": __version__,
+        "versions": package_versions(),
+        "platform": platform_info(),
+        "git_commit": git_commit(),
+        "problem": {"name": problem.name, "path": problem.path, "sha256": problem.sha256,
+                    "seed": problem.seed},
+        "seeds": seeds,
+        "options": options,
+        "cache_dir": cache_dir,
+        "stages": stages,
+        "total_wall_s": total_wall_s,
+        "finished_utc": finished_utc,
+        "hash": {
+            "method": (f"sha256 of canonical JSON: sorted keys, no whitespace, floats to "
+                       f"{SIGNIFICANT_DIGITS} significant digits, NaN/inf as strings, timing keys "
+                       f"{sorted(TIMING_KEYS)} and volatile keys {sorted(VOLATILE_KEYS)} removed "
+                       "(studio.report.manifest.numeric_hash)"),
+            "results": numeric_hash(results),
+            "sections": {k: numeric_hash(v) for k, v in sorted(results.items())},
+            "timeseries": {k: columns_hash(v) for k, v in sorted(timeseries.items())},
+        },
+    }
