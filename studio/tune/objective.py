@@ -22,22 +22,7 @@ import numpy as np
 from studio.simulate import ClosedLoop, IOChain, noise_sequences, reference_for_controller
 from studio.simulate import horizon as loop_horizon
 from studio.errors import DesignError
-
-
-def jit_function(name: str, inputs, outputs, jit: bool = True) -> ca.Function:
-    """A CasADi function, compiled to machine code when a C compiler is available.
-
-    Compilation takes seconds but makes the 10^5-step closed loop 3-5x faster, which dominates
-    tuning; without a compiler the CasADi virtual machine gives the same numbers, slower.
-    """
-    if jit:
-        try:
-            return ca.Function(name, inputs, outputs, {
-                "jit": True, "compiler": "shell",
-                "jit_options": {"flags": ["-O2"], "verbose": False}})
-        except RuntimeError:
-            pass
-    return ca.Function(name, inputs, outputs)
+from studio.jit import jit_function
 
 
 @dataclass(frozen=True)
