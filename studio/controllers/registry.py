@@ -84,8 +84,13 @@ def make_controller(name: str, context: ControlContext, params: dict | None = No
     >>> ctrl = make_controller("ff-pid", ctx, {"kp_V_per_m": 5e7})  # doctest: +SKIP
     """
     cls = controller_class(name)
+    # the structural options that rebuild this controller elsewhere (a Dask worker, a parameters
+    # file); a feedforward object given explicitly cannot be recorded and is left out
+    recorded = {k: v for k, v in options.items() if k != "feedforward"}
     if name == "fuzzy" and "feedforward" not in options:
         from studio.controllers.feedforward import FeedForward
 
         options["feedforward"] = FeedForward(context)
-    return cls(context, params, **options)
+    ctrl = cls(context, params, **options)
+    ctrl.options = recorded
+    return ctrl

@@ -144,17 +144,19 @@ class TuningObjective:
         # step in one compiled function: exact derivatives at (1 + n_params) times the cost of a
         # simulation, instead of CasADi's generic derivative of the mapped horizon, which
         # falls back to its virtual machine for the compiled step
-        npc = len(self.controller.param_names)
+        # sensitivities only in the directions of the tuned parameters
+        idx = [self.controller.param_names.index(nm) for nm in self.scaling.names]
+        npc = len(idx)
         nw = self.loop.n_state
         ws = ca.SX.sym("w", nw)
         Sw = ca.SX.sym("Sw", nw, npc)
         ins = step.sx_in()
         w_next, out = step.call([ws] + ins[1:])
         pc_s = ins[5]
-        Jw = ca.jacobian(w_next, ws)
-        Jp = ca.jacobian(w_next, pc_s)
-        Sw_next = Jw @ Sw + Jp
-        Sx = ca.jacobian(out[0], ws) @ Sw  # x_k does not depend on p directly
+        E = np.zeros((len(self.controller.param_names), npc))
+        E[idx, range(npc)] = 1.0
+        Sw_next = ca.jtimes(w_next, ws, Sw) + ca.jtimes(w_next, pc_s, ca.DM(E))
+        Sx = ca.jtimes(out[0], ws, Sw)  # x_k does not depend on p directly
         g = ca.Function("loop_sens_sx", [ws, Sw] + ins[1:],
                         [ca.vertcat(w_next, ca.vec(Sw_next)), ca.vertcat(out[0], Sx.T)])
         aug = ca.SX.sym("w_aug", nw * (1 + npc))
@@ -166,15 +168,14 @@ class TuningObjective:
         self._data = (w0, rc, noise, dither, pp, r)
 
     def _pc_and_dpc(self, z):
-        """Controller parameter vector at ``z`` and its Jacobian d p_c / d z."""
+        """Controller parameter vector at ``z`` and d(tuned parameters)/dz (a diagonal)."""
         pvec = self.controller.param_vector().astype(float)
-        dp = np.zeros((len(pvec), len(z)))
         vals = self.scaling.to_params(z)
+        scale = np.empty(len(z))
         for i, name in enumerate(self.scaling.names):
-            j = self.controller.param_names.index(name)
-            pvec[j] = vals[name]
-            dp[j, i] = vals[name] * np.log(10.0) if self.scaling.log[i] else 1.0
-        return pvec, dp
+            pvec[self.controller.param_names.index(name)] = vals[name]
+            scale[i] = vals[name] * np.log(10.0) if self.scaling.log[i] else 1.0
+        return pvec, np.diag(scale)
 
     def value_and_jacobian(self, z):
         """RMS error per scenario (m) and its Jacobian w.r.t. the optimiser variables."""

@@ -36,8 +36,10 @@ def test_objective_equals_simulation_rms(small_problem, pi_controller):
     np.testing.assert_allclose(J, rms, rtol=1e-10)
 
 
-def test_sensitivities_match_finite_differences(small_problem, pi_controller):
-    sc = Scaling.from_bounds(pi_controller.tunable())
+@pytest.mark.parametrize("tuned", [["kp_V_per_m", "ki_V_per_m_s"], ["ki_V_per_m_s"]])
+def test_sensitivities_match_finite_differences(small_problem, pi_controller, tuned):
+    """Exact sensitivities (all or a subset of the parameters tuned) against central differences."""
+    sc = Scaling.from_bounds({k: pi_controller.tunable()[k] for k in tuned})
     obj = TuningObjective(small_problem, pi_controller, sc, small_problem.scenarios(), jit=False)
     z = sc.to_z(pi_controller.params)
     J, dJ = obj.value_and_jacobian(z)
