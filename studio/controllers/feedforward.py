@@ -24,7 +24,8 @@ sample to sample along ``xd``); it is second-order accurate, differing from the 
 the inverse by ``Ts^2 u''/12`` (about 5e-7 V for the 1 Hz benchmark at 10 kHz, far below one DAC
 step of 3 mV at the actuator).  ``hold="midpoint"`` evaluates the inverse at ``t_m + Ts/2`` with
 six-point half-sample stencils (O(Ts^4)) and the Dahl state advanced half a step; it is there for
-comparison (the two give the same tracking error on the benchmark to a fraction of a nanometre).
+comparison: on the 10 s benchmark it leaves 1.75 nm RMS against 1.90 nm, on 2 s 0.77 nm against
+0.73 nm, a difference below the sensor noise (1 nm RMS).
 ``hold="none"`` holds ``u(t_m)``, the uncompensated scheme.
 
 The central stencils at ``t_{m+1}`` reach ``t_{m+3}``, so ``P = d + 3`` (``P = 3`` with
@@ -99,7 +100,8 @@ class FeedForward(Controller):
     def __init__(self, context: ControlContext, params: dict | None = None, hold: str = "average",
                  compensate_delay: bool = True):
         if hold not in HOLD_SCHEMES:
-            raise DesignError(f"feedforward: unknown hold '{hold}'; use one of {list(HOLD_SCHEMES)}")
+            raise DesignError(
+                f"feedforward: unknown hold '{hold}'; use one of {list(HOLD_SCHEMES)}")
         h = context.hysteresis
         if h is not None and getattr(h, "driver", "x") != "x":
             raise DesignError(

@@ -20,12 +20,12 @@ Discretisation
     ``Q`` depends on the tuning parameter ``lambda_s``, which gradient-based tuning
     differentiates, so it is discretised *symbolically* with the bilinear (Tustin) map
     ``s = (2 / Ts) (z - 1) / (z + 1)``.  The map is applied to first-order sections
-    ``(1 - s / p_i) / (lambda s + 1)`` (``p_i`` the plant poles) and ``1 / (lambda s + 1)``,
-    each realised in transposed direct form II: exactly ``c2d(Q, Ts, 'tustin')``, but with the
+    ``(1 - s / p_i) / (lambda s + 1)`` (``p_i`` the plant poles; one second-order section if
+    they are complex) and ``1 / (lambda s + 1)``, each realised in transposed direct form II: exactly ``c2d(Q, Ts, 'tustin')``, but with the
     n-fold filter pole split into well-conditioned one-pole sections (a single order-n
     polynomial would move a repeated pole by ``eps^(1/n)``, too much for single-precision C).
 
-    ``Q(1) Gm_d(1) = (K / T) (T / K) = 1`` holds exactly (Tustin and ZOH both keep the DC gain),
+    ``Q(1) Gm_d(1) = (K / T) (T / K) = 1`` holds to rounding (Tustin and ZOH both keep the DC gain),
     so the equivalent feedback controller ``C = Q / (1 - Q Gm_d)`` has an exact integrator: no
     steady-state error for a constant reference or input disturbance with a perfect model.
 
@@ -38,8 +38,11 @@ Disturbance filter
     The hysteretic force acts at the plant input.  With the plain low-pass filter the response to
     an input disturbance is ``(1 - f) Gm``, which keeps the stage's slow pole ``p_slow``
     (-10 rad/s for the thesis stage: a 0.1 s tail, whatever lambda).  ``filter="slow-pole"``
-    uses ``f(s) = (beta s + 1) / (lambda s + 1)^n`` with ``beta`` chosen so that ``f(p_slow) = 1``,
-    which cancels that pole in ``1 - f`` (it needs ``n >= 3`` to stay proper).  It costs some
+    uses ``f(s) = (beta s + 1) / (lambda s + 1)^n`` with ``beta`` chosen so that ``1 - Q Gm``
+    vanishes at that pole, which removes it from the disturbance response (it needs ``n >= 3`` to
+    stay proper).  The continuous condition ``f(p_slow) = 1`` is not enough in the sampled loop:
+    hold and delay shift the loop gain by ~``exp(-p_slow (d + 1/2) Ts)``, so ``beta`` (a symbolic
+    function of lambda) is matched to the discrete loop (:func:`slow_pole_match`).  It costs some
     overshoot in the reference response, which is why :class:`IMC2DOF` applies it to the
     disturbance channel only.
 """
@@ -160,7 +163,50 @@ def slow_pole_rad_per_s(lin: LinearParams) -> float:
     return float(p[0].real) if abs(p[0].imag) < 1e-12 * abs(p[0]) else math.nan
 
 
-def q_sections(lin: LinearParams, lam, n: int, filter: str = "lowpass"):
+def slow_pole_match(lin: LinearParams, Ts_s: float, delay_samples: int) -> tuple[float, float]:
+    """What the sampled loop needs for the slow-pole filter to cancel the slow pole exactly.
+
+    In continuous time ``f(p_slow) = 1`` makes ``1 - Q Gm`` vanish at the slow pole.  In the
+    sampled loop ``Q_d Gm_d`` is not ``f``: the ZOH and the delay add about
+    ``exp(-s (d + 1/2) Ts)`` (1.0015 at ``p_slow`` for the thesis stage at 10 kHz with one sample
+    of delay, which leaves a fifth of the tail).  Writing ``Q_d Gm_d z^-d = f_d(z) g(z)`` with the
+    Tustin filter ``f_d`` and ``g`` the rest, the slow-mode residue of the input-disturbance
+    response vanishes when ``f_d(z_p) g(z_p) = 1`` at the ZOH pole ``z_p = exp(p_slow Ts)``.
+    ``g`` has a removable near-cancellation there (the Tustin zero of ``Q`` against the ZOH pole,
+    1e-10 apart at 10 kHz), evaluated here in factored form.
+
+    Returns
+    -------
+    s_p : float
+        ``z_p`` mapped back through the bilinear transform, rad/s (``f_d(z_p) = f(s_p)``).
+    g_p : float
+        ``g(z_p)`` (dimensionless, ~1).
+    """
+    M, D, K, T = lin.M_kg, lin.D_Ns_per_m, lin.K_N_per_m, lin.T_N_per_V
+    c = 2.0 / Ts_s
+    Ad, Bd, _ = zoh_model(lin, Ts_s)
+    ev = np.linalg.eigvals(Ad).real
+    zp, zf = float(np.max(ev)), float(np.min(ev))
+    # Tustin image of M s^2 + D s + K, times (z + 1)^2: a (z - zq_slow)(z - zq_fast)
+    nq = [M * c * c + D * c + K, 2.0 * K - 2.0 * M * c * c, M * c * c - D * c + K]
+    zq = np.roots(nq).real
+    zq_fast = float(zq[np.argmax(np.abs(zq - zp))])
+    # ZOH numerator C adj(zI - Ad) B for C = [1, 0]
+    nd = (zp - Ad[1, 1]) * Bd[0] + Ad[0, 1] * Bd[1]
+    g = nq[0] * (zp - zq_fast) * nd * zp ** (-int(delay_samples)) / (T * (zp + 1.0) ** 2 * (zp - zf))
+    return c * (zp - 1.0) / (zp + 1.0), float(g)
+
+
+def slow_pole_beta(lam, n: int, s_p: float, g_p: float = 1.0):
+    """Lead time constant ``beta`` (s) of ``f = (beta s + 1) / (lambda s + 1)^n`` such that
+    ``f(s_p) g_p = 1`` (``g_p = 1``, ``s_p = p_slow``: the continuous-time condition)."""
+    pw = 1.0
+    for _ in range(n):  # repeated products, not pow(): exact and cheap in generated C
+        pw = pw * (lam * s_p + 1.0)
+    return (pw / g_p - 1.0) / s_p
+
+
+def q_sections(lin: LinearParams, lam, n: int, beta=None):
     """``Q(s) = f(s) / Gm(s)`` as a cascade of continuous first- or second-order sections.
 
     Parameters
@@ -171,8 +217,9 @@ def q_sections(lin: LinearParams, lam, n: int, filter: str = "lowpass"):
         Filter time constant lambda, s.
     n : int
         Filter order.
-    filter : {"lowpass", "slow-pole"}
-        Filter shape (module docstring).
+    beta : float or casadi.SX, optional
+        Lead time constant of the slow-pole filter ``(beta s + 1) / (lambda s + 1)^n``, s
+        (None: the low-pass ``1 / (lambda s + 1)^n``).
 
     Returns
     -------
@@ -190,13 +237,7 @@ def q_sections(lin: LinearParams, lam, n: int, filter: str = "lowpass"):
     else:
         secs = [([M / T, D / T, K / T], _polymul(pole, pole))]
     used = 2
-    if filter == "slow-pole":
-        ps = float(p[0].real)
-        # f(p_slow) = 1: (beta p + 1) = (lam p + 1)^n
-        g = 1.0
-        for _ in range(n):  # repeated products, not pow(): exact and cheap in generated C
-            g = g * (lam * ps + 1.0)
-        beta = (g - 1.0) / ps
+    if beta is not None:
         secs.append(([beta, 1.0], pole))
         used = 3
     secs += [([1.0], pole)] * (n - used)
@@ -245,22 +286,28 @@ class _ModelBased(Controller):
     # internal model: ym_k = Cd xm_k; xm_{k+1} = Ad xm_k + Bd u_{k-d}; buffer of d inputs
     def _model_step(self, xm, buf, u_in):
         d = self.delay_samples
-        ym = float(self._Cd[0]) * xm[0] + float(self._Cd[1]) * xm[1]
         u_del = buf[0] if d else u_in
         Ad, Bd = self._Ad, self._Bd
         xm_next = ca.vertcat(Ad[0, 0] * xm[0] + Ad[0, 1] * xm[1] + Bd[0] * u_del,
                              Ad[1, 0] * xm[0] + Ad[1, 1] * xm[1] + Bd[1] * u_del)
         # element list, not buf[1:]: a one-element SX slices to 1x0, which vertcat miscounts
         buf_next = ca.vertcat(*[buf[j] for j in range(1, d)], u_in) if d else ca.SX(0, 1)
-        return ym, xm_next, buf_next
+        return xm_next, buf_next
 
     def _model_output(self, xm):
         return float(self._Cd[0]) * xm[0] + float(self._Cd[1]) * xm[1]
 
+    def beta_s(self, lam, n: int):
+        """Lead time constant of the slow-pole filter for ``lambda = lam`` (s; symbolic or float),
+        matched to the sampled loop (:func:`slow_pole_match`)."""
+        s_p, g_p = slow_pole_match(self.linear, self.context.Ts_s, self.delay_samples)
+        return slow_pole_beta(lam, n, s_p, g_p)
+
     def _q_step(self, e, s, lam, n, filter):
         """One step of the discretised ``Q`` on the input ``e`` (m); returns ``(v_V, s_next)``."""
         out, k, nxt = e, 0, []
-        for num, den in q_sections(self.linear, lam, n, filter):
+        beta = self.beta_s(lam, n) if filter == "slow-pole" else None
+        for num, den in q_sections(self.linear, lam, n, beta):
             b, a = tustin(num, den, self.context.Ts_s)
             m = len(a) - 1
             out, sn = _df2t(b, a, out, [s[k + i] for i in range(m)])
@@ -389,8 +436,38 @@ class IMC(_ModelBased):
         e = r_now - y + ym
         v, sq_next = self._q_step(e, sq, self.p(p, "lambda_s"), n, self.filter)
         u = saturate(u_ff + v, ctx.u_min_V, ctx.u_max_V)
-        _, xm_next, mbuf_next = self._model_step(xm, mbuf, u - u_ff)
+        xm_next, mbuf_next = self._model_step(xm, mbuf, u - u_ff)
         return u, ca.vertcat(x_ff_next, rbuf_next, sq_next, xm_next, mbuf_next)
+
+
+class FeedforwardIMC(IMC):
+    """Two-degree-of-freedom IMC whose set-point path is the inverse-Dahl feedforward.
+
+    The reference of a nanopositioning scan is known ahead, so the set-point "filter" of a 2-DOF
+    IMC need not lag: the set-point path is the exact model inverse with preview
+    (:class:`studio.controllers.feedforward.FeedForward`, thesis eq. 26), and the IMC loop with
+    its own filter ``1/(lambda s + 1)^n`` only rejects what the feedforward leaves (model error,
+    the hysteresis the model misses, noise).  This is :class:`IMC` with ``feedforward`` given;
+    :class:`IMC2DOF` is the classical form with a low-pass set-point filter.
+
+    Parameters
+    ----------
+    context : ControlContext
+    params : dict, optional
+        ``lambda_s`` (s) and the feedforward's model parameters ``ff_*``.
+    filter_order : int
+        Disturbance filter order ``n >= 2``.
+    filter : {"lowpass", "slow-pole"}
+    """
+
+    name = "imc2dof"
+
+    def __init__(self, context: ControlContext, params: dict | None = None, filter_order: int = 2,
+                 filter: str = "lowpass"):
+        from studio.controllers.feedforward import FeedForward
+
+        super().__init__(context, params, filter_order=filter_order,
+                         feedforward=FeedForward(context), filter=filter)
 
 
 class IMC2DOF(_ModelBased):
@@ -422,7 +499,7 @@ class IMC2DOF(_ModelBased):
     delay line (delay_samples)]``.  The internal model is driven by the applied (clipped) voltage.
     """
 
-    name = "imc2dof"
+    name = "imc2dof-filter"
 
     def __init__(self, context: ControlContext, params: dict | None = None,
                  setpoint_order: int = 2, disturbance_order: int = 2,
@@ -457,7 +534,7 @@ class IMC2DOF(_ModelBased):
         vr, sr_next = self._q_step(r, sr, self.p(p, "lambda_r_s"), nr, "lowpass")
         vd, sd_next = self._q_step(y - ym, sd, self.p(p, "lambda_d_s"), nd, self.disturbance_filter)
         u = saturate(vr - vd, ctx.u_min_V, ctx.u_max_V)
-        _, xm_next, mbuf_next = self._model_step(xm, mbuf, u)
+        xm_next, mbuf_next = self._model_step(xm, mbuf, u)
         return u, ca.vertcat(sr_next, sd_next, xm_next, mbuf_next)
 
 
@@ -489,7 +566,10 @@ class ModifiedIMC(_ModelBased):
         - measurement noise reaches the output through ``T``, halved at low frequency, but the
           reference is doubled, so the signal-to-noise ratio of the output is that of unity
           feedback with the same ``Q``; nothing is "removed".
-        The perfect tracking claimed by eq. 38 holds only for an exact model.
+        The perfect tracking claimed by eq. 38 holds only for an exact *linear* model.  On the
+        benchmark of ``problems/thesis.toml`` (hysteresis in the plant, not in ``Gm``) the
+        halved rejection of the hysteretic force leaves about 1.0e-6 m RMS (1.5e-6 m under the
+        +-2 % variations), not the thesis' 1.36e-8 m; the IMC with the same lambda does better.
 
     Parameters
     ----------
@@ -504,11 +584,14 @@ class ModifiedIMC(_ModelBased):
 
     Notes
     -----
-    Realisation: ``u = sat(v)``, ``v = Q(k r - y + Gm_d (u - v))``.  The last term is what the
-    thesis' two model copies leave when they are driven by the clipped (IMC loop) and unclipped
-    (inner loop of ``C'``) voltages: zero while the voltage is within its limits, an anti-windup
-    term otherwise.  State layout: ``[Q sections (n), model of the clipped excess (2),
-    its input delay line (delay_samples)]``.
+    Realisation: ``u = sat(Q (k r - y))``, the reduced form above (``n`` states instead of
+    ``n + 2 (2 + d)``).  ``Q`` is stable and has no integrator, so clipping winds nothing up.  The
+    literal structure (an inner model copy driven by the unclipped voltage, the IMC's copy by the
+    clipped one) differs from it only while the voltage is clipped, and recovers no better: after a
+    50 um reference step that saturates the amplifier both leave about 0.6 % of error at 0.5 s,
+    because ``Q`` cancels the stage's slow pole and clipping acts as an input disturbance, which
+    decays with that pole (0.1 s) in either form.
+    State layout: ``[Q sections (n)]``.
     """
 
     name = "mimc"
@@ -535,15 +618,10 @@ class ModifiedIMC(_ModelBased):
 
     @property
     def n_state(self) -> int:
-        return self.filter_order + 2 + int(self.context.delay_samples)
+        return self.filter_order
 
     def _build(self, state, r, y, p):
         ctx = self.context
-        n, d = self.filter_order, self.delay_samples
-        sq, xm, mbuf = state[:n], state[n:n + 2], state[n + 2:n + 2 + d]
-        ym_excess = self._model_output(xm)
-        e = self.reference_gain * r - y + ym_excess
-        v, sq_next = self._q_step(e, sq, self.p(p, "lambda_s"), n, "lowpass")
-        u = saturate(v, ctx.u_min_V, ctx.u_max_V)
-        _, xm_next, mbuf_next = self._model_step(xm, mbuf, u - v)
-        return u, ca.vertcat(sq_next, xm_next, mbuf_next)
+        v, s_next = self._q_step(self.reference_gain * r - y, state, self.p(p, "lambda_s"),
+                                 self.filter_order, "lowpass")
+        return saturate(v, ctx.u_min_V, ctx.u_max_V), s_next

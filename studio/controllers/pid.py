@@ -34,6 +34,7 @@ State layout: ``[feedforward state, e_{k-1} (m), y_{k-1} (m), D_{k-1} (V), a_{k-
 from __future__ import annotations
 
 import casadi as ca
+import numpy as np
 
 from studio.controllers.base import ControlContext, Controller, saturate
 from studio.controllers.feedforward import FeedForward
@@ -67,6 +68,8 @@ class FeedForwardPID(Controller):
 
     Notes
     -----
+    The feedforward enters unsaturated and the sum is saturated once, so the back-calculation
+    sees the whole excess over the limits (eq. 27 adds the two before the amplifier).
     The error uses ``r(t_k)``, the reference sample aligned with the measurement ``y_k``; with a
     feedforward the step receives the previewed ``r(t_{k+P})`` and takes ``r(t_k)`` from the
     feedforward's buffer.
@@ -93,14 +96,17 @@ class FeedForwardPID(Controller):
 
     # -- parameters ----------------------------------------------------------------------
     def default_params(self) -> dict:
-        """PI-dominant defaults for the thesis stage (Table 1) at 10 kHz.
+        """Starting values for the thesis stage (Table 1) at 10 kHz with one sample of delay.
 
-        ``ti_s = 0.1`` s cancels the slow pole (``-K/D`` = -10 rad/s), ``kp_V_per_m = 1e8`` puts
-        the crossover near ``Kp T/(K Ti)`` ~ 1.8e3 rad/s, well below the fast pole (1.4e4 rad/s)
-        and the phase lost to one sample of delay plus the hold; a small filtered derivative;
-        ``tt_s`` ten samples (Astrom and Hagglund suggest ``Td < Tt < Ti``).
+        ``kp_V_per_m = 1e8`` puts the crossover near 1.9e3 rad/s, below the fast pole
+        (1.4e4 rad/s) and the phase lost to the delay and the hold; ``ti_s = 2e-3`` s places the
+        PI zero at 500 rad/s, a decade below.  Loop margins (ZOH plant, one sample of delay):
+        13 dB and 53 deg.  An integral time at the slow pole (``Ti = D/K = 0.1`` s, the textbook
+        cancellation) gives more phase but leaves load disturbances and saturation to decay with
+        that pole's 0.1 s.  ``td_s = 1e-5`` s is a small derivative, ``n_filter = 10``;
+        ``tt_s = 1e-3`` s (ten samples) lies between Td and Ti as Astrom and Hagglund suggest.
         """
-        d = {"kp_V_per_m": 1e8, "ti_s": 0.1, "td_s": 1e-5, "tt_s": 1e-3, "n_filter": 10.0}
+        d = {"kp_V_per_m": 1e8, "ti_s": 2e-3, "td_s": 1e-5, "tt_s": 1e-3, "n_filter": 10.0}
         if self.feedforward is not None:
             d.update({f"ff_{k}": v for k, v in self.feedforward.params.items()})
         return d
@@ -134,8 +140,6 @@ class FeedForwardPID(Controller):
 
     def init(self):
         """At rest: feedforward initial state, then zero error, measurement, derivative, output."""
-        import numpy as np
-
         ff = self.feedforward.init() if self.feedforward is not None else np.zeros(0)
         return np.concatenate([np.asarray(ff, float).ravel(), np.zeros(4)])
 

@@ -20,7 +20,8 @@ CONTROLLERS: dict[str, tuple[str, str]] = {
     "ff-pid": ("studio.controllers.pid", "FeedForwardPID"),
     "pid": ("studio.controllers.pid", "PID"),
     "imc": ("studio.controllers.imc", "IMC"),
-    "imc2dof": ("studio.controllers.imc", "IMC2DOF"),
+    "imc2dof": ("studio.controllers.imc", "FeedforwardIMC"),
+    "imc2dof-filter": ("studio.controllers.imc", "IMC2DOF"),
     "mimc": ("studio.controllers.imc", "ModifiedIMC"),
     "fuzzy": ("studio.controllers.fuzzy", "FuzzyController"),
 }
@@ -84,6 +85,10 @@ def make_controller(name: str, context: ControlContext, params: dict | None = No
     >>> ctrl = make_controller("ff-pid", ctx, {"kp_V_per_m": 5e7})  # doctest: +SKIP
     """
     cls = controller_class(name)
+    if name == "imc2dof-filter" and "filter_order" in options:
+        n = options.pop("filter_order")
+        options.setdefault("setpoint_order", n)
+        options.setdefault("disturbance_order", n)
     # the structural options that rebuild this controller elsewhere (a Dask worker, a parameters
     # file); a feedforward object given explicitly cannot be recorded and is left out
     recorded = {k: v for k, v in options.items() if k != "feedforward"}

@@ -10,8 +10,8 @@ THESIS_TABLE = {
     "ff-pid": ("feedforward + feedback", 1.5e-6, 5.85e-7, 1.79e-6),
     "imc": ("IMC", 1.2e-6, 5.8e-7, 4.056e-7),
     "mimc": ("modified IMC", 7.0e-8, 1.36e-8, 7.17e-7),
-    "imc2dof": ("two-DOF IMC", 1.5e-7, 5.82e-8, None),
-    "fuzzy": ("fuzzy", 1.3e-6, 5.82e-7, 4.67e-7),
+    "imc2dof": ("two-DOF IMC (ff set-point)", 1.5e-7, 5.82e-8, None),
+    "fuzzy": ("fuzzy (+ feedforward)", 1.3e-6, 5.82e-7, 4.67e-7),
 }
 CONTROLLERS = ["ff", "ff-pid", "imc", "imc2dof", "mimc", "fuzzy"]
 DEFAULT_FILTER_ORDER = 2

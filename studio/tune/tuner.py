@@ -112,18 +112,43 @@ def evaluate(problem, controller, scenarios: list[dict] | None = None, executor=
 
 
 def _margins(problem, controller) -> dict:
+    """Gain and phase margins of the nominal linearised loop (empty when not applicable)."""
+    from studio.controllers.analysis import loop_analysis
+
     try:
-        from studio.controllers.analysis import loop_analysis
-    except ImportError:
-        return {}
-    try:
-        a = loop_analysis(problem, controller)
-    except Exception as exc:  # a controller without a meaningful linearisation
+        d = loop_analysis(controller).to_dict()
+    except Exception as exc:  # noqa: BLE001 - a controller without a meaningful linearisation
         return {"available": False, "reason": str(exc).splitlines()[0][:200]}
-    d = a.to_dict() if hasattr(a, "to_dict") else dict(a)
-    keep = {k: d[k] for k in d if not isinstance(d[k], (list, np.ndarray))}
+    keep = {k: v for k, v in d.items() if not isinstance(v, (list, dict))}
     keep["available"] = True
     return keep
+
+
+def margins_ok(m: dict) -> bool:
+    """Stable, and the stated margins where the loop has crossovers (None: no crossover)."""
+    if not m.get("available"):
+        return True
+    gm, pm = m.get("gain_margin_dB"), m.get("phase_margin_deg")
+    return bool(m.get("stable", True) and (gm is None or gm >= MIN_GAIN_MARGIN_DB)
+                and (pm is None or pm >= MIN_PHASE_MARGIN_DEG))
+
+
+def _enforce_margins(problem, factory, scaling, z0, z, steps: int = 12):
+    """Keep the margin constraints: if the optimum violates them, back off along the segment from
+    the (feasible) starting design towards the optimum, to the furthest feasible point found by
+    bisection.  Returns ``(z, note)``."""
+    if margins_ok(_margins(problem, factory(scaling.to_params(z)))):
+        return z, ""
+    if not margins_ok(_margins(problem, factory(scaling.to_params(z0)))):
+        return z, "margin constraints violated, also at the starting design"
+    lo, hi = 0.0, 1.0
+    for _ in range(steps):
+        mid = 0.5 * (lo + hi)
+        if margins_ok(_margins(problem, factory(scaling.to_params(z0 + mid * (z - z0))))):
+            lo = mid
+        else:
+            hi = mid
+    return z0 + lo * (z - z0), f"margin constraints active: backed off to {lo:.3f} of the step"
 
 
 def _gradient(obj: TuningObjective, z0: np.ndarray, objective: str, max_iter: int, history):
@@ -158,7 +183,7 @@ def _gradient(obj: TuningObjective, z0: np.ndarray, objective: str, max_iter: in
     res = optimize.minimize(lambda v: v[nz], x0, jac=lambda v: np.r_[np.zeros(nz), 1.0],
                             method="SLSQP", constraints=[cons],
                             bounds=list(zip(zl, zu)) + [(0, None)],
-                            options={"maxiter": max_iter, "ftol": 1e-6})
+                            options={"maxiter": max_iter, "ftol": 1e-4})
     return res.x[:nz], bool(res.success), str(res.message)
 
 
@@ -205,7 +230,7 @@ def tune(problem, name: str, *, filter_order: int | None = None, objective: str 
         raise DesignError(f"objective must be 'worst' or 'mean', got {objective!r}")
     if optimizer not in ("gradient", "pso"):
         raise DesignError(f"optimizer must be 'gradient' or 'pso', got {optimizer!r}")
-    imc_family = name in ("imc", "imc2dof", "mimc")
+    imc_family = name in ("imc", "imc2dof", "imc2dof-filter", "mimc")
     if filter_order is not None and not imc_family:
         raise DesignError(f"--filter-order applies to imc, imc2dof and mimc, not to {name!r}")
     if imc_family and filter_order is None:
@@ -255,17 +280,18 @@ def tune_factory(problem, factory, name: str, options: dict, *, objective: str =
             raise SolverError(f"tuning {name}: CasADi evaluation failed "
                               f"({str(exc).splitlines()[-1]})") from None
         evaluations = obj.evaluations
+        z, note = _enforce_margins(problem, factory, scaling, z0, z)
+        if note:
+            message = f"{message}; {note}"
         controller = factory(scaling.to_params(z))
     ev = evaluate(problem, controller, scenarios, executor)
     margins = _margins(problem, controller)
     cons = {"max_saturation_fraction": MAX_SATURATION_FRACTION,
             "saturation_ok": ev["saturation_fraction"] <= MAX_SATURATION_FRACTION}
     if margins.get("available"):
-        gm, pm = margins.get("gain_margin_dB"), margins.get("phase_margin_deg")
         cons.update({"min_gain_margin_dB": MIN_GAIN_MARGIN_DB,
                      "min_phase_margin_deg": MIN_PHASE_MARGIN_DEG,
-                     "margins_ok": bool((gm is None or gm >= MIN_GAIN_MARGIN_DB)
-                                        and (pm is None or pm >= MIN_PHASE_MARGIN_DEG))})
+                     "margins_ok": margins_ok(margins)})
     rms = ev["rms_m"]
     return TuneResult(
         controller=name, options=options, params=dict(controller.params),
