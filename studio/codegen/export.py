@@ -237,6 +237,25 @@ def _collapse_c99_branches(text: str) -> str:
     return pattern.sub(pick, text)
 
 
+#: CasADi's SX code uses a real work variable directly as a truth value in ``if_else`` (``(a?b:0)``)
+#: and the logical operations (``(a&&b)``, ``(a||b)``, ``(!a)``); clang's -Wfloat-conversion
+#: rejects a floating-point value in a boolean context.  ``a!=0`` is the same test (NaN counts as
+#: true in both, as in the float32 evaluator).
+_TRUTH_TESTS = (
+    (re.compile(r"\((a\d+)\?"), r"(\1!=0?"),
+    (re.compile(r"\((a\d+)&&(a\d+)\)"), r"(\1!=0&&\2!=0)"),
+    (re.compile(r"\((a\d+)\|\|(a\d+)\)"), r"(\1!=0||\2!=0)"),
+    (re.compile(r"\(!(a\d+)\)"), r"(\1==0)"),
+)
+
+
+def _explicit_truth_tests(body: str) -> str:
+    """Rewrite CasADi's implicit truth tests of reals as comparisons with zero."""
+    for pattern, repl in _TRUTH_TESTS:
+        body = pattern.sub(repl, body)
+    return body
+
+
 def generate_kernel(fun: ca.Function, prefix: str, precision: str) -> tuple[str, tuple[str, ...]]:
     """C text of the CasADi kernel, cleaned for embedding in the module.
 
@@ -331,6 +350,7 @@ def generate_kernel(fun: ca.Function, prefix: str, precision: str) -> tuple[str,
         + "  }\n}\n"
         + body[close + 1 :]
     )
+    body = _explicit_truth_tests(body)
     kernel = preamble.rstrip() + "\n\n" + body
     warnings: tuple[str, ...] = ()
     if precision == "float":

@@ -47,14 +47,20 @@ from studio.models.plant import PLANT_PARAM_NAMES
 HOLD_SCHEMES = ("average", "midpoint", "none")
 
 
+# The stencils are written on differences to the centre sample (their coefficients sum to zero,
+# so this is the same formula): neighbouring reference samples differ by ~1e-8 m on a 1e-4 m
+# signal, and in single precision (the DSP build) forming 16 x[3] - 30 x[2] + ... directly loses
+# most of those digits, while x[i] - x[2] of close numbers is exact (Sterbenz).
 def _d1(x, h):
     """Central five-point first derivative at ``x[2]`` (eq. 47), ``x`` five samples, ``h`` in s."""
-    return (x[0] - 8 * x[1] + 8 * x[3] - x[4]) / (12 * h)
+    c = x[2]
+    return ((x[0] - c) - 8 * (x[1] - c) + 8 * (x[3] - c) - (x[4] - c)) / (12 * h)
 
 
 def _d2(x, h):
     """Central five-point second derivative at ``x[2]`` (eq. 48)."""
-    return (-x[4] + 16 * x[3] - 30 * x[2] + 16 * x[1] - x[0]) / (12 * h * h)
+    c = x[2]
+    return (-(x[4] - c) + 16 * (x[3] - c) + 16 * (x[1] - c) - (x[0] - c)) / (12 * h * h)
 
 
 # Six-point half-sample stencils at the midpoint between x[2] and x[3] (exact for polynomials of

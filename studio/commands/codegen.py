@@ -1,0 +1,111 @@
+"""``studio codegen CONTROLLER``: export a controller to C for the TMS320C6713, optionally verified.
+
+Writes ``<prefix>.h``/``<prefix>.c`` (the module), ``main.c`` (host harness),
+``dsk6713_main.c`` (DSK skeleton) and ``codegen.json`` into the output directory; see
+:func:`studio.codegen.flow.codegen`.
+"""
+
+from __future__ import annotations
+
+import sys
+
+from studio.commands._common import add_force, add_json, add_problem, load
+
+CONTROLLER_NAMES = ["ff", "ff-pid", "pid", "imc", "imc2dof", "mimc", "fuzzy"]
+
+
+def add_parser(sub):
+    p = sub.add_parser(
+        "codegen", help="export a controller to C (TMS320C6713) and verify it",
+        description="Export CONTROLLER, designed for the problem (default parameters, or those "
+                    "of --params), as a self-contained C89 module for the TMS320C6713 DSP.  "
+                    "--verify compiles it strictly with every host compiler, compares it with "
+                    "its model, runs it under ASan+UBSan, cross-compiles it for a "
+                    "single-precision FPU, runs it in the loop with the Python plant over the "
+                    "problem's benchmark against the Python controller, and counts its "
+                    "instructions per step with callgrind.")
+    p.add_argument("controller", metavar="CONTROLLER",
+                   help=f"one of {', '.join(CONTROLLER_NAMES)}")
+    add_problem(p)
+    p.add_argument("--params", default=None, metavar="FILE",
+                   help="tuned parameters (JSON from 'studio tune --out'); default: the "
+                        "controller's defaults for the problem")
+    p.add_argument("--filter-order", type=int, default=None, metavar="N",
+                   help="IMC filter order (imc, imc2dof, mimc); default 2 or the parameters "
+                        "file's")
+    p.add_argument("--precision", choices=["float", "double"], default="float",
+                   help="arithmetic of the module (default float, the C6713's fast FPU path)")
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="output directory (default build/codegen/<problem>/"
+                        "<controller>_<precision>); an existing non-empty one needs --force")
+    p.add_argument("--prefix", default=None,
+                   help="C symbol prefix (default the controller name, '-' as '_')")
+    p.add_argument("--verify", action="store_true",
+                   help="compile, compare, sanitize, cross-compile, run in the loop, count "
+                        "instructions")
+    p.add_argument("--sil-horizon-s", type=float, default=None, metavar="S",
+                   help="simulated time of the software-in-the-loop runs in s (default the "
+                        "whole benchmark)")
+    add_force(p)
+    add_json(p)
+    p.set_defaults(func=run)
+
+
+def _fmt(v, unit: str, scale: float = 1.0, digits: int = 3) -> str:
+    return "-" if v is None else f"{v * scale:.{digits}g} {unit}".rstrip()
+
+
+def _verdict(ok) -> str:
+    return "skipped" if ok is None else ("ok" if ok else "FAILED")
+
+
+def run(args) -> int:
+    from studio.cli import emit_json
+    from studio.codegen.flow import codegen
+    from studio.errors import StudioError
+
+    if args.controller not in CONTROLLER_NAMES:
+        raise StudioError(f"unknown controller '{args.controller}'; choose one of: "
+                          f"{', '.join(CONTROLLER_NAMES)}")
+    if args.sil_horizon_s is not None and not args.sil_horizon_s > 0:
+        raise StudioError(f"--sil-horizon-s {args.sil_horizon_s} must be positive")
+    problem = load(args)
+
+    def progress(msg: str) -> None:
+        if not args.json and sys.stderr.isatty():
+            print(f"  {msg} ...", file=sys.stderr, flush=True)
+
+    res = codegen(problem, args.controller, params=args.params, precision=args.precision,
+                  out_dir=args.out, verify=args.verify, force=args.force, prefix=args.prefix,
+                  filter_order=args.filter_order, sil_horizon_s=args.sil_horizon_s,
+                  progress=progress)
+    d = res.to_dict()
+    if args.json:
+        emit_json(d)
+    else:
+        opts = "".join(f" {k}={v}" for k, v in res.options.items())
+        print(f"{res.controller}{opts} exported in {res.precision} to {res.out_dir} "
+              f"({d['n_state']} states, {d['n_param']} parameters)")
+        for f in d["files"]:
+            print(f"  {f}")
+        for w in d["warnings"]:
+            print(f"  warning: {w}")
+        if res.verify_result is not None:
+            print(f"  compilers: {', '.join(d['compilers']) or '-'}; sanitizers "
+                  f"{_verdict(d['sanitizer_ok'])}; cross build {_verdict(d['cross_ok'])}")
+            print(f"  C vs model: max |du| {_fmt(d['max_abs_du_V'], 'V')}"
+                  + ("" if d["sil_max_ulp"] is None else f" ({d['sil_max_ulp']:.3g} ulp)"))
+            if res.sil is not None:
+                print(f"  in the loop ({d['sil_samples']} samples): RMS "
+                      f"{_fmt(d['sil_rms_m'], 'nm', 1e9, 5)} with C, "
+                      f"{_fmt(d['python_rms_m'], 'nm', 1e9, 5)} in Python "
+                      f"({100 * d['rms_rel_diff']:.3g} % apart)")
+            if d["instructions_per_step"] is not None:
+                print(f"  {d['instructions_per_step']} host instructions per step (budget "
+                      f"{d['budget_cycles']} C6713 cycles at 25 kHz)")
+            for s in d["skipped"]:
+                print(f"  skipped: {s}")
+    if not res.ok:
+        raise StudioError(f"verification failed ({len(res.problems)} problem(s), files kept for "
+                          f"inspection): {res.problems[0]}", where=str(res.out_dir))
+    return 0

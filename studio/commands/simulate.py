@@ -1,0 +1,299 @@
+"""``studio simulate``: the problem's stage in open loop, or driven by a recorded voltage.
+
+Without ``--voltage`` the reference of the problem is applied through the static inverse
+``u = K r / T`` and the problem's whole I/O chain (DAC, amplifier clip, sensor noise and ADC, one
+sample of delay).  With ``--voltage FILE`` (CSV ``t_s,u_V``, uniform step; extra columns such as
+a record's ``x_m`` are ignored) that voltage is applied *at the actuator* through the direct chain
+(no DAC, no clip, no delay), on the file's own time grid.
+
+``--out`` writes ``t_s,u_V,x_m``: row k is the true position ``x(t_k)`` and the voltage held over
+``[t_k, t_k + Ts)``; row 0 is the initial state (the stage at rest).
+
+The flow lives in :func:`run_simulation` (a controller may be passed in), so the command stays a
+thin wrapper: load, simulate, summarise, write.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+
+from studio.commands._common import add_force, add_json, add_problem, check_out_file, load
+from studio.errors import DataError
+
+__all__ = ["add_parser", "run", "run_simulation", "read_voltage", "simulation_summary",
+           "VoltageRecord", "reference_period_s"]
+
+#: signals whose ``frequency_Hz`` option is the repetition rate (period 1/f) of the reference
+_PERIODIC = ("rectified_sine", "sine", "triangle")
+
+
+@dataclasses.dataclass(frozen=True)
+class VoltageRecord:
+    """A validated voltage sequence at the actuator.
+
+    Attributes
+    ----------
+    t_s : numpy.ndarray
+        Sample times in s, uniform step.
+    u_V : numpy.ndarray
+        Voltage in V, held over ``[t_k, t_k + Ts)``.
+    path : str
+        The file it was read from.
+    """
+
+    t_s: np.ndarray
+    u_V: np.ndarray
+    path: str = ""
+
+    @property
+    def Ts_s(self) -> float:
+        """Mean sampling step in s."""
+        return float((self.t_s[-1] - self.t_s[0]) / (self.t_s.size - 1))
+
+
+def read_voltage(path, u_min_V: float | None = None, u_max_V: float | None = None,
+                 min_samples: int = 10) -> VoltageRecord:
+    """Read and validate a voltage CSV (header with ``t_s`` and ``u_V``).
+
+    The checks are those of :func:`studio.identify.data.load_record` (uniform step within
+    :data:`studio.identify.data.STEP_RTOL` of the median, increasing time, finite numbers), and
+    the voltage must lie within the actuator's limits when they are given.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The CSV file.
+    u_min_V, u_max_V : float, optional
+        Allowed voltage range at the actuator, V.
+    min_samples : int
+        Fewest samples accepted.
+
+    Returns
+    -------
+    VoltageRecord
+
+    Raises
+    ------
+    DataError
+        One line naming the file, the line and the fix.
+    """
+    from studio.identify.data import STEP_RTOL, _is_number
+
+    p = Path(path)
+    where = str(p)
+    if not p.is_file():
+        raise DataError("voltage file not found; pass a CSV with header t_s,u_V", where=where)
+    try:
+        with open(p, newline="", encoding="utf-8-sig") as fh:
+            rows = list(csv.reader(fh))
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise DataError(f"cannot read the file as CSV text ({exc}); save it as CSV",
+                        where=where) from None
+    if not rows:
+        raise DataError("empty file; expected a header line t_s,u_V and data rows", where=where)
+    header = [c.strip() for c in rows[0]]
+    if all(_is_number(c) for c in header if c):
+        raise DataError("line 1 is data, not a header; insert the header line t_s,u_V",
+                        where=where)
+    missing = [c for c in ("t_s", "u_V") if c not in header]
+    if missing:
+        raise DataError(f"line 1 (header): missing column(s) {', '.join(missing)}; found "
+                        f"'{','.join(header)}', expected t_s,u_V", where=where)
+    it, iu = header.index("t_s"), header.index("u_V")
+    t, u = [], []
+    for line, row in enumerate(rows[1:], start=2):
+        if not row or all(not c.strip() for c in row):
+            continue
+        if len(row) != len(header):
+            raise DataError(f"line {line}: {len(row)} cell(s), the header has {len(header)}; fix "
+                            "the row's separators or remove it", where=where)
+        vals = []
+        for j, name in ((it, "t_s"), (iu, "u_V")):
+            cell = row[j].strip()
+            try:
+                v = float(cell)
+            except ValueError:
+                raise DataError(f"line {line}, column {name}: non-numeric value {cell!r}; write a "
+                                "number (decimal point '.', no units)", where=where) from None
+            if not math.isfinite(v):
+                raise DataError(f"line {line}, column {name}: {cell!r} is not finite; remove or "
+                                "fill the sample", where=where)
+            vals.append(v)
+        t.append(vals[0])
+        u.append(vals[1])
+    if len(t) < min_samples:
+        raise DataError(f"{len(t)} data row(s), fewer than the {min_samples} required; use a "
+                        "longer voltage sequence", where=where)
+    t_arr, u_arr = np.array(t), np.array(u)
+    dt = np.diff(t_arr)
+    if np.any(dt <= 0):
+        k = int(np.flatnonzero(dt <= 0)[0]) + 2
+        raise DataError(f"data row {k}: time {t_arr[k - 1]!r} s is not after the previous "
+                        f"{t_arr[k - 2]!r} s; sort the rows by t_s and remove duplicates",
+                        where=where)
+    med = float(np.median(dt))
+    bad = np.flatnonzero(np.abs(dt - med) > STEP_RTOL * med)
+    if bad.size:
+        k = int(bad[0]) + 2
+        raise DataError(f"data row {k}: time step {float(dt[k - 2])!r} s differs from the median "
+                        f"step {med!r} s by more than {STEP_RTOL:g} relative; resample the "
+                        "voltage to a uniform step", where=where)
+    for lim, cmp, word in ((u_min_V, np.less, "below"), (u_max_V, np.greater, "above")):
+        if lim is None:
+            continue
+        out = np.flatnonzero(cmp(u_arr, lim))
+        if out.size:
+            k = int(out[0]) + 1
+            raise DataError(f"data row {k}: u_V = {u_arr[k - 1]!r} V is {word} the actuator limit "
+                            f"{lim!r} V of the problem; scale the voltage into "
+                            f"[{u_min_V!r}, {u_max_V!r}] V", where=where)
+    return VoltageRecord(t_s=t_arr, u_V=u_arr, path=where)
+
+
+def reference_period_s(problem) -> float | None:
+    """Period of the problem's reference in s, if it is one of the periodic signals."""
+    ref = problem.reference
+    f = ref.options.get("frequency_Hz", 1.0 if ref.signal == "rectified_sine" else None)
+    if ref.signal.replace("-", "_") in _PERIODIC and f:
+        return 1.0 / float(f)
+    return None
+
+
+def run_simulation(problem, controller=None, *, voltage: VoltageRecord | None = None,
+                   scenarios: list[dict] | None = None, seed: int | None = None,
+                   quantize: str = "exact"):
+    """Simulate ``problem`` with ``controller``, or with a voltage at the actuator.
+
+    Parameters
+    ----------
+    problem : studio.problem.Problem
+        The stage, its I/O chain and its reference.
+    controller : studio.controllers.base.Controller, optional
+        Default: the static inverse ``u = K r / T`` (open loop).  Ignored with ``voltage``.
+    voltage : VoltageRecord, optional
+        Drive the stage with this voltage (V, at the actuator) through the direct chain on its
+        own time grid (its step replaces the problem's control period).
+    scenarios : list of dict, optional
+        Plant-parameter overrides (default: nominal only; ``problem.scenarios()`` for the
+        variation set).
+    seed : int, optional
+        Sensor-noise seed (default: the problem's).
+    quantize : {"exact", "dither"}
+        Quantiser model.
+
+    Returns
+    -------
+    studio.simulate.SimResult
+    """
+    from studio.controllers.open_loop import OpenLoopVoltage
+    from studio.simulate import IOChain, control_context, simulate
+
+    if voltage is None:
+        return simulate(problem, controller, scenarios=scenarios, seed=seed, quantize=quantize)
+    prob = dataclasses.replace(problem, Ts_s=voltage.Ts_s)
+    io = IOChain.direct()
+    ctrl = OpenLoopVoltage(control_context(prob, io))
+    return simulate(prob, ctrl, scenarios=scenarios, io=io, seed=seed, quantize=quantize,
+                    r_ctrl=voltage.u_V, t_s=voltage.t_s)
+
+
+def simulation_summary(result, problem, with_reference: bool = True) -> dict:
+    """Metrics of a simulation, per scenario, for ``--json`` and reports.
+
+    Parameters
+    ----------
+    result : studio.simulate.SimResult
+    problem : studio.problem.Problem
+    with_reference : bool
+        Include the tracking metrics against the problem's reference (False for a voltage run).
+
+    Returns
+    -------
+    dict
+        ``problem``, ``controller``, ``n_samples``, ``Ts_s``, ``duration_s``, ``scenarios``
+        (a list: ``u_min_V``, ``u_max_V``, ``x_min_m``, ``x_max_m`` and, with the reference,
+        :class:`studio.metrics.TrackingMetrics` fields) and the nominal scenario's values at the
+        top level.  Metrics use the true position (m), voltages are those applied (V).
+    """
+    from studio.metrics import tracking_metrics
+
+    t = result.t_s
+    period = reference_period_s(problem) if with_reference else None
+    if period is not None and t[-1] - t[0] < period * (1 - 1e-9):
+        period = None  # shorter than a period: no loop area
+    per = []
+    for i in range(result.x_m.shape[0]):
+        x, u = result.x_m[i], result.u_V[i]
+        d = {"u_min_V": float(u.min()), "u_max_V": float(u.max()),
+             "x_min_m": float(x.min()), "x_max_m": float(x.max())}
+        if with_reference:
+            r = result.r_m if result.r_m.ndim == 1 else result.r_m[i]
+            d.update(tracking_metrics(t, r, x, u, period_s=period).to_dict())
+        per.append(d)
+    out = {"problem": problem.name, "controller": result.controller, "n_samples": int(t.size),
+           "Ts_s": float(t[1] - t[0]) if t.size > 1 else None,
+           "duration_s": float(t[-1] - t[0]), "reference": problem.reference.signal
+           if with_reference else None}
+    out.update(per[0])
+    out["scenarios"] = per
+    return out
+
+
+def write_trajectory(path, result, force: bool = False) -> Path:
+    """Write the nominal scenario as CSV ``t_s,u_V,x_m`` (true position), atomically."""
+    from studio.identify.data import write_record
+
+    return write_record(path, result.t_s, result.u_V[0], result.x_m[0], "u_V", force=force)
+
+
+def add_parser(sub):
+    p = sub.add_parser(
+        "simulate", help="simulate the stage in open loop or with a voltage file",
+        description="Simulate the problem's stage: the static-inverse voltage of its reference "
+                    "through its I/O chain, or (--voltage) a CSV voltage t_s,u_V applied at the "
+                    "actuator through the ideal chain on the file's time grid.")
+    add_problem(p)
+    p.add_argument("--voltage", metavar="FILE", default=None,
+                   help="CSV t_s,u_V (uniform step, V at the actuator) to drive the stage with")
+    p.add_argument("--out", metavar="FILE", default=None,
+                   help="write t_s,u_V,x_m (true position; row 0 = initial state)")
+    p.add_argument("--seed", type=int, default=None, help="sensor-noise seed (default: problem's)")
+    add_force(p)
+    add_json(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from studio.cli import emit_json
+
+    problem = load(args)
+    out = check_out_file(args.out, args.force) if args.out else None  # before the work
+    voltage = None
+    if args.voltage:
+        voltage = read_voltage(args.voltage, problem.actuator.u_min_V, problem.actuator.u_max_V)
+    result = run_simulation(problem, voltage=voltage, seed=args.seed)
+    summary = simulation_summary(result, problem, with_reference=voltage is None)
+    summary["voltage_file"] = voltage.path if voltage else None
+    if out is not None:
+        write_trajectory(out, result, force=True)  # existence was checked against --force
+        summary["out"] = str(out)
+    if args.json:
+        emit_json(summary)
+        return 0
+    src = f"voltage {voltage.path}" if voltage else f"{result.controller} open loop"
+    print(f"simulate {problem.name}: {src}, {summary['n_samples']} samples at "
+          f"{summary['Ts_s']:.3g} s")
+    print(f"  u in [{summary['u_min_V']:.3f}, {summary['u_max_V']:.3f}] V, x in "
+          f"[{summary['x_min_m'] * 1e6:.3f}, {summary['x_max_m'] * 1e6:.3f}] um")
+    if voltage is None:
+        pct = "" if summary["pp_pct"] is None else f" ({summary['pp_pct']:.3f} % of the amplitude)"
+        print(f"  tracking error RMS {summary['rms_m'] * 1e9:.2f} nm, p-p "
+              f"{summary['pp_m'] * 1e9:.2f} nm{pct}")
+    if out is not None:
+        print(f"  wrote {out}")
+    return 0
