@@ -20,6 +20,9 @@ def add_parser(sub):
     add_problem(p)
     p.add_argument("--filter-order", type=int, default=None, metavar="N",
                    help="IMC filter order (imc, imc2dof, mimc); default: enumerate 2, 3, 4")
+    p.add_argument("--filter", dest="filter_type", choices=["lowpass", "slow-pole"], default=None,
+                   help="IMC filter shape (imc, imc2dof): lowpass 1/(lambda s+1)^n (default) or "
+                        "slow-pole (beta s+1)/(lambda s+1)^n, n >= 3")
     p.add_argument("--objective", choices=["worst", "mean"], default="worst",
                    help="aggregate over scenarios (default worst)")
     p.add_argument("--optimizer", choices=["gradient", "pso"], default="gradient",
@@ -57,6 +60,7 @@ def run(args) -> int:
     executor = make_executor(args.workers, args.scheduler)
     try:
         result = tune(problem, args.controller, filter_order=args.filter_order,
+                      filter_type=args.filter_type,
                       objective=args.objective, optimizer=args.optimizer, seed=args.seed,
                       horizon_s=args.horizon_s, max_iter=args.max_iter, executor=executor,
                       progress=sys.stderr.isatty() and not args.json)

@@ -15,6 +15,14 @@ THESIS_TABLE = {
 }
 CONTROLLERS = ["ff", "ff-pid", "imc", "imc2dof", "mimc", "fuzzy"]
 DEFAULT_FILTER_ORDER = 2
+#: structural choices the comparison uses per controller (filter order and shape of the IMC
+#: family): the slow-pole filter removes the stage's 0.1 s pole from the disturbance response,
+#: which a pure low-pass IMC leaves as a tail (measured: 55 nm against ~7 nm RMS on thesis.toml)
+DESIGNS = {
+    "imc": {"filter_order": 3, "filter_type": "slow-pole"},
+    "imc2dof": {"filter_order": 3, "filter_type": "slow-pole"},
+    "mimc": {"filter_order": 2},
+}
 
 
 @dataclass
@@ -48,10 +56,11 @@ class Comparison:
 
 
 def compare(problem, controllers=None, params_dir=None, optimizer="gradient", objective="worst",
-            executor=None, progress=None, filter_order=DEFAULT_FILTER_ORDER) -> Comparison:
+            executor=None, progress=None, filter_order=None) -> Comparison:
     """Tune (or load from ``params_dir/<name>.json`` and re-evaluate) every controller.
 
-    ``progress(name, i, n)`` is called before each controller.
+    ``progress(name, i, n)`` is called before each controller.  The IMC family uses the
+    structural choices of :data:`DESIGNS` unless ``filter_order`` is given.
     """
     from pathlib import Path
 
@@ -65,7 +74,9 @@ def compare(problem, controllers=None, params_dir=None, optimizer="gradient", ob
     for i, name in enumerate(names):
         if progress:
             progress(name, i, len(names))
-        fo = filter_order if name in ("imc", "imc2dof", "mimc") else None
+        design = dict(DESIGNS.get(name, {}))
+        if filter_order is not None and name in DESIGNS:
+            design = {"filter_order": filter_order}
         path = Path(params_dir) / f"{name}.json" if params_dir else None
         if path is not None and path.is_file():
             doc = load_params(path, name)
@@ -81,8 +92,8 @@ def compare(problem, controllers=None, params_dir=None, optimizer="gradient", ob
                 constraints={}, evaluations=0, wall_s=0.0, converged=True,
                 message=f"loaded from {path}")
         else:
-            comp.results[name] = tune(problem, name, filter_order=fo, optimizer=optimizer,
-                                      objective=objective, executor=executor)
+            comp.results[name] = tune(problem, name, optimizer=optimizer, objective=objective,
+                                      executor=executor, **design)
     return comp
 
 

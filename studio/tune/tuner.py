@@ -202,7 +202,8 @@ def _pso(obj: TuningObjective, z0, objective: str, max_iter: int, seed, history,
     return res.x, bool(res.converged), res.message
 
 
-def tune(problem, name: str, *, filter_order: int | None = None, objective: str = "worst",
+def tune(problem, name: str, *, filter_order: int | None = None, filter_type: str | None = None,
+         objective: str = "worst",
          optimizer: str = "gradient", seed: int | None = None, horizon_s: float | None = None,
          max_iter: int | None = None, executor=None, progress: bool = False,
          jit: bool = True) -> TuneResult:
@@ -216,6 +217,10 @@ def tune(problem, name: str, *, filter_order: int | None = None, objective: str 
     filter_order : int, optional
         IMC filter order; when None for an IMC-family controller, 2, 3 and 4 are each tuned and
         the best kept.
+    filter_type : {"lowpass", "slow-pole"}, optional
+        IMC filter shape (``imc``, ``imc2dof``): ``1/(lambda s + 1)^n`` (default) or
+        ``(beta s + 1)/(lambda s + 1)^n``, which also cancels the stage's slow pole in the
+        disturbance response (n >= 3).
     objective : {"worst", "mean"}
         Aggregation of the RMS error over scenarios.
     optimizer : {"gradient", "pso"}
@@ -233,18 +238,26 @@ def tune(problem, name: str, *, filter_order: int | None = None, objective: str 
     imc_family = name in ("imc", "imc2dof", "imc2dof-filter", "mimc")
     if filter_order is not None and not imc_family:
         raise DesignError(f"--filter-order applies to imc, imc2dof and mimc, not to {name!r}")
+    if filter_type is not None and name not in ("imc", "imc2dof"):
+        raise DesignError(f"--filter applies to imc and imc2dof, not to {name!r}")
+    if filter_type not in (None, "lowpass", "slow-pole"):
+        raise DesignError(f"--filter must be 'lowpass' or 'slow-pole', got {filter_type!r}")
     if imc_family and filter_order is None:
         best = None
-        for n in FILTER_ORDERS:
-            r = tune(problem, name, filter_order=n, objective=objective, optimizer=optimizer,
+        orders = [n for n in FILTER_ORDERS if filter_type != "slow-pole" or n >= 3]
+        for n in orders:
+            r = tune(problem, name, filter_order=n, filter_type=filter_type, objective=objective,
+                     optimizer=optimizer,
                      seed=seed, horizon_s=horizon_s, max_iter=max_iter, executor=executor,
                      progress=progress, jit=jit)
             if best is None or r.worst_rms_m < best.worst_rms_m:
                 best = r
-        best.message += f" (filter order chosen by enumeration over {list(FILTER_ORDERS)})"
+        best.message += f" (filter order chosen by enumeration over {orders})"
         return best
 
     options = {"filter_order": filter_order} if imc_family else {}
+    if filter_type is not None:
+        options["filter"] = filter_type
     return tune_factory(problem, lambda params=None: build_controller(problem, name, params,
                                                                        **options),
                         name, options, objective=objective, optimizer=optimizer, seed=seed,
