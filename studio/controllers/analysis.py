@@ -390,7 +390,7 @@ def loop_analysis(controller: Controller, plant=None, *, f_Hz=None, n_freq: int 
     m = margins(L, f)
     cl = closed_loop_ss(controller, lin, state=state, r=r, y=y, p=p)
     poles = np.linalg.eigvals(np.asarray(cl.A)) if cl.A.size else np.zeros(0)
-    stable = bool(np.all(np.abs(poles) < 1.0 - STABILITY_TOL))
+    stable = bool(np.all(np.abs(_loop_modes(P, Cy)) < 1.0 - STABILITY_TOL))
     Smag = np.abs(Sf)
     above = np.nonzero(Smag >= 1.0 / math.sqrt(2.0))[0]
     f_bw = float(f[above[0]]) if len(above) and above[0] > 0 else math.nan
@@ -404,6 +404,36 @@ def loop_analysis(controller: Controller, plant=None, *, f_Hz=None, n_freq: int 
         peak_T=float(np.max(np.abs(Tf))), f_bandwidth_Hz=f_bw, poles=poles, stable=stable,
         plant=lin.as_dict(),
     )
+
+
+def _loop_modes(P, Cy) -> np.ndarray:
+    """Closed-loop eigenvalues of the feedback loop proper.
+
+    Controller states that the measurement cannot reach, directly or through other states (a
+    feedforward's reference buffer and hysteresis model, driven by the reference alone), are not
+    modes of the feedback loop: linearised at rest the feedforward's hysteresis state is a pure
+    integrator of the reference increments (eigenvalue 1) although it stays bounded on any
+    trajectory.  They act on the loop like the reference does, as an input, and are removed
+    here.  Reachability is structural: CasADi's Jacobians are exactly zero where the step
+    function does not depend on an input, so no rank tolerance is involved.
+    """
+    import control
+
+    A = np.asarray(Cy.A, float)
+    n = A.shape[0]
+    if n:
+        B = np.asarray(Cy.B, float).ravel()
+        reach = B != 0.0
+        while True:
+            grown = reach | np.any(A[:, reach] != 0.0, axis=1)
+            if np.array_equal(grown, reach):
+                break
+            reach = grown
+        idx = np.nonzero(reach)[0]
+        Cy = control.ss(A[np.ix_(idx, idx)], np.asarray(Cy.B, float)[idx],
+                        np.asarray(Cy.C, float)[:, idx], np.asarray(Cy.D, float), Cy.dt)
+    fb = control.feedback(P, Cy)
+    return np.linalg.eigvals(np.asarray(fb.A, float)) if fb.A.size else np.zeros(0)
 
 
 def is_stable(controller: Controller, plant=None, **lin) -> bool:

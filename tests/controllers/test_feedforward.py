@@ -257,10 +257,11 @@ def test_at_rest_and_errors(problem):
     assert np.all(ff.init() == 0)
     u, s = ff.step(ff.init(), 0.0, 0.0)
     assert u == 0.0 and np.all(s == 0)
-    # a constant voltage-free hold: K x / T for a reference at rest away from zero
+    # a reference at rest away from zero (Dahl state at rest): the static inverse K x / T
     state = np.r_[np.full(ff.buffer_length, 10e-6), 0.0, 0.0]
     u, _ = ff.step(state, 10e-6, 0.0)
-    assert u == pytest.approx(problem.linear.K_N_per_m * 10e-6 / problem.linear.T_N_per_V, rel=1e-12)
+    lin = problem.linear
+    assert u == pytest.approx(lin.K_N_per_m * 10e-6 / lin.T_N_per_V, rel=1e-12)
     with pytest.raises(DesignError, match="hold"):
         FeedForward(ctx, hold="cubic")
     bw = BoucWenVoltage({"alpha_d_m_per_V": 1e-6, "beta_per_V": 0.01, "gamma_per_V": 0.0,

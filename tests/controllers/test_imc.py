@@ -28,6 +28,8 @@ PROBLEM = load_problem(ROOT / "problems" / "thesis.toml")
 LIN = PROBLEM.linear
 M, D, K, T = LIN.M_kg, LIN.D_Ns_per_m, LIN.K_N_per_m, LIN.T_N_per_V
 TS = PROBLEM.Ts_s
+# voltage limits far away, for properties of the linear loop
+WIDE = dict(u_min=-1e6, u_max=1e6)
 FREQS_HZ = np.array([0.3, 3.0, 30.0, 300.0, 1000.0, 3000.0, 4900.0])
 
 
@@ -104,12 +106,14 @@ def test_imc_transfer_function_matches_python_control(n, lam, delay):
 def test_slow_pole_filter_transfer_function_and_beta():
     lam, n = 5e-4, 3
     ctrl = IMC(context(1), {"lambda_s": lam}, filter_order=n, filter="slow-pole")
-    p_slow = max(np.roots([M, D, K]).real)
-    beta = ((lam * p_slow + 1) ** n - 1) / p_slow
-    f = control.tf([beta, 1.0], np.polymul(np.polymul([lam, 1], [lam, 1]), [lam, 1]))
-    assert abs(complex(f(p_slow)) - 1.0) < 1e-12  # the property beta is chosen for
+    beta = float(ctrl.beta_s(lam, n))
     ref = freq(control.feedback(ref_q(lam, n, beta), ref_model(1), sign=+1), FREQS_HZ)
     assert rel_err(-ss_freq(linearise(ctrl), 1, FREQS_HZ), ref) < 1e-8
+    # beta is the continuous-time choice f(p_slow) = 1 corrected for hold and delay:
+    # f(p_slow) = exp(-p_slow (d + 1/2) Ts) to first order
+    p_slow = max(np.roots([M, D, K]).real)
+    f = control.tf([beta, 1.0], np.polymul(np.polymul([lam, 1], [lam, 1]), [lam, 1]))
+    assert complex(f(p_slow)).real == pytest.approx(math.exp(p_slow * 1.5 * TS), rel=1e-6)
 
 
 def test_slow_pole_filter_removes_the_slow_tail_of_an_input_disturbance():
@@ -198,10 +202,7 @@ def test_saturated_voltage_drives_the_internal_model():
 
 
 # -- gradients ----------------------------------------------------------------------------
-# limits far away: the clip's slope (0 or 1) has nothing to do with lambda
-WIDE = dict(u_min=-1e6, u_max=1e6)
-
-
+# (wide limits: the clip's slope, 0 or 1, has nothing to do with lambda)
 @pytest.mark.parametrize("make", [
     lambda: IMC(context(1, **WIDE), filter_order=3),
     lambda: IMC(context(1, **WIDE), filter_order=3, filter="slow-pole"),
@@ -213,8 +214,9 @@ def test_gradient_wrt_lambda_matches_finite_differences(make):
     rng = np.random.default_rng(3)
     # a state away from zero: filter sections in V, internal model 20 um and 0.1 mm/s
     s0 = rng.normal(size=ctrl.n_state)
-    n_q = ctrl.n_state - 2 - ctrl.context.delay_samples
-    s0[n_q:n_q + 2] = [20e-6, 1e-4]
+    if not isinstance(ctrl, ModifiedIMC):  # the others end with the model and its delay line
+        n_q = ctrl.n_state - 2 - ctrl.context.delay_samples
+        s0[n_q:n_q + 2] = [20e-6, 1e-4]
     r0, y0 = 30e-6, 29e-6
     f = ctrl.function()
     p = ca.SX.sym("p", len(ctrl.param_names))
@@ -270,7 +272,7 @@ def sine_fit(t, y, f_hz):
 @pytest.mark.parametrize("double", [False, True])
 def test_modified_imc_halves_the_reference_with_a_perfect_model(double):
     io = IOChain.direct()
-    ctrl = ModifiedIMC(control_context(PROBLEM, io), {"lambda_s": 3e-4}, double_reference=double)
+    ctrl = ModifiedIMC(context(0, **WIDE), {"lambda_s": 3e-4}, double_reference=double)
     t = np.arange(0, 2.0, TS)
     r = 50e-6 + 40e-6 * np.sin(2 * np.pi * 0.5 * t)
     res = simulate(PROBLEM, ctrl, io=io, plant=Plant(LIN, None), r_ctrl=r, t_s=t)
@@ -284,7 +286,7 @@ def test_modified_imc_halves_the_reference_with_a_perfect_model(double):
 def test_modified_imc_gain_error_under_model_mismatch():
     """The doubled reference turns a DC model error delta into ~delta/2 of tracking error."""
     io = IOChain.direct()
-    ctx = control_context(PROBLEM, io)
+    ctx = context(0, **WIDE)  # a linear property: no clipping of the step's first voltages
     t = np.arange(0, 1.5, TS)
     r = np.full_like(t, 50e-6)
     plant = Plant(LIN, None)

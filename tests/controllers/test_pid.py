@@ -47,10 +47,16 @@ def run(ctrl, r, y):
 
 
 def reference_pid(g):
-    s = control.tf("s")
-    C = g["kp_V_per_m"] * (1 + 1 / (g["ti_s"] * s)
-                           + g["td_s"] * s / (1 + g["td_s"] * s / g["n_filter"]))
-    return control.c2d(C, TS, method="backward_diff")
+    """python-control's backward-difference discretisation of the continuous PID.
+
+    Realised in state space as the parallel sum P + I + filtered D: the transfer-function form
+    ``(Kp Td (1 + 1/N) s^2 + ...) / (Td/N s^2 + s)`` loses about 2e-9 (relative) of the integral's
+    unit pole to rounding, enough to show over a step response.
+    """
+    kp, ti, td, n = g["kp_V_per_m"], g["ti_s"], g["td_s"], g["n_filter"]
+    C = control.parallel(control.tf([kp], [1]), control.tf([kp / ti], [1, 0]),
+                         control.tf([kp * td, 0], [td / n, 1]))
+    return control.c2d(control.ss(C), TS, method="backward_diff")
 
 
 @pytest.mark.parametrize("derivative_on", ["measurement", "error"])
@@ -144,12 +150,14 @@ def test_gradient_matches_finite_differences(problem, with_ff):
     assert ctrl.context.u_min_V < u0 < ctrl.context.u_max_V
     for i, name in enumerate(ctrl.param_names):
         dp = np.zeros_like(p0)
-        dp[i] = 1e-6 * abs(p0[i])
+        dp[i] = 1e-6 * abs(p0[i]) if p0[i] != 0 else 1e-6
         fd = (float(f(state, r, y, p0 + dp)[0]) - float(f(state, r, y, p0 - dp)[0])) / (2 * dp[i])
         floor = 1e-15 * max(abs(u0), 1.0) / dp[i]
         assert abs(g[i] - fd) <= 1e-6 * abs(g[i]) + 10 * floor, (name, g[i], fd)
-    # the PID gains all act at this state
-    assert np.all(np.abs(g[:5]) > 0)
+    # unsaturated, every gain but the tracking time acts on u
+    names = ctrl.param_names
+    assert all(g[names.index(k)] != 0 for k in ("kp_V_per_m", "ti_s", "td_s", "n_filter"))
+    assert g[names.index("tt_s")] == 0
 
 
 def test_back_calculation_gradient_through_saturation(problem):
