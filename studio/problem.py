@@ -140,6 +140,8 @@ class Problem:
     variation: VariationSpec
     simulation: SimulationSpec
     identification: IdentificationSpec
+    #: settings of the design flow (``studio run``), validated by :class:`studio.flow.FlowOptions`
+    flow: dict = field(default_factory=dict)
 
     # -- derived objects ------------------------------------------------------------------
     def hysteresis(self):
@@ -274,7 +276,7 @@ _FIXED_NAMES = {"dahl1": ["sigma_N_per_m", "fc_N", "exponent"],
 def parse_problem(data: dict, path: str = "<problem>", sha256: str = "") -> Problem:
     """Validate a parsed TOML document; see :func:`load_problem`."""
     allowed = {"name", "description", "seed", "plant", "hysteresis", "reference", "control",
-               "actuator", "sensor", "variation", "simulation", "identification"}
+               "actuator", "sensor", "variation", "simulation", "identification", "flow"}
     for key in data:
         if key not in allowed:
             raise _err(path, key, f"unknown top-level key; allowed: {sorted(allowed)}")
@@ -393,7 +395,14 @@ def parse_problem(data: dict, path: str = "<problem>", sha256: str = "") -> Prob
                    description=str(data.get("description", "")), linear=lin,
                    hysteresis_model=model, hysteresis_params=hparams, reference=reference, Ts_s=Ts,
                    actuator=actuator, sensor=sensor, variation=variation, simulation=simulation,
-                   identification=ident)
+                   identification=ident, flow=_flow_section(data, path))
+
+
+def _flow_section(data, path) -> dict:
+    flow = data.get("flow", {})
+    if not isinstance(flow, dict):
+        raise _err(path, "flow", "[flow] must be a table")
+    return dict(flow)
 
 
 def load_problem(path: str | Path) -> Problem:

@@ -187,10 +187,19 @@ class ClosedLoop:
         Quantiser model (see module docstring).
     integrator : {"exp", "rk4"}
         Plant integrator (see :meth:`studio.models.plant.Plant.functions`).
+    jit : bool
+        Compile the loop to C (CasADi's JIT through the system C compiler, ``-O2``) in chunks of
+        ``jit_chunk`` periods, accumulated over the horizon.  The result is identical to the
+        interpreted loop (the same expression graph), about 10x faster on long horizons, at a
+        one-off compile cost of a few seconds.  If compilation fails the loop falls back to the
+        interpreter and :attr:`jit_error` says why.  Default False (interpreted).
+    jit_chunk : int
+        Control periods per compiled chunk (compile time grows with it, call overhead shrinks).
     """
 
     def __init__(self, plant, controller: Controller, io: IOChain, Ts_s: float,
-                 substeps: int | None = None, quantize: str = "exact", integrator: str = "exp"):
+                 substeps: int | None = None, quantize: str = "exact", integrator: str = "exp",
+                 jit: bool = False, jit_chunk: int = 25):
         if quantize not in ("exact", "dither"):
             raise ValueError("quantize must be 'exact' or 'dither'")
         self.plant = plant
@@ -200,8 +209,13 @@ class ClosedLoop:
         self.integrator = integrator
         self.substeps = substeps or plant.substeps_for(Ts_s, integrator)
         self.quantize = quantize
+        self.jit = bool(jit)
+        self.jit_chunk = max(1, int(jit_chunk))
+        #: why the JIT was not used (None: not requested, or it worked)
+        self.jit_error = None
         self._step = None
         self._horizon = {}
+        self._jit_chunks = {}
 
     @property
     def n_state(self) -> int:
@@ -251,8 +265,21 @@ class ClosedLoop:
     def horizon_function(self, n_samples: int) -> ca.Function:
         """``loop(w0, r[1xN], noise[1xN], dither[2xN], p_plant, p_ctrl) -> (w[.xN], out[4xN])``."""
         if n_samples not in self._horizon:
-            self._horizon[n_samples] = horizon(self.step_function(), n_samples)
+            f = self._jit_horizon(n_samples) if self.jit else None
+            self._horizon[n_samples] = f if f is not None else horizon(self.step_function(),
+                                                                       n_samples)
         return self._horizon[n_samples]
+
+    def _jit_horizon(self, n_samples: int):
+        """The compiled horizon function, or None (and :attr:`jit_error` set) if compiling fails."""
+        L = min(self.jit_chunk, n_samples)
+        try:
+            if L not in self._jit_chunks:
+                self._jit_chunks[L] = compile_chunk(self.step_function(), L)
+            return chunked_horizon(self._jit_chunks[L], self.step_function(), n_samples)
+        except Exception as exc:  # no compiler, or it failed: the interpreter still works
+            self.jit_error = f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1][:200]}"
+            return None
 
     def initial_state(self) -> np.ndarray:
         w0 = np.zeros(self.n_state)
@@ -301,6 +328,67 @@ def horizon(step: ca.Function, n_samples: int, name: str = "loop") -> ca.Functio
            for i in range(step.n_in())]
     ins[0] = ca.MX.sym(step.name_in(0), step.size1_in(0))
     return ca.Function(name, ins, acc.call(ins), [step.name_in(i) for i in range(step.n_in())],
+                       [step.name_out(i) for i in range(step.n_out())])
+
+
+def compile_chunk(step: ca.Function, n_steps: int, flags=("-O2",)) -> ca.Function:
+    """``step`` unrolled over ``n_steps`` periods and compiled to C (CasADi JIT, shell compiler).
+
+    ``chunk(w0, r[1xL], noise[1xL], dither[2xL], p_plant, p_ctrl) -> (w_L, w[.xL], out[4xL])``.
+    Unrolling keeps the expression graph of ``step`` unchanged (so results are identical to the
+    interpreter's) while a compiled call replaces ``L`` interpreted ones: the interpreter's
+    per-call overhead, not arithmetic, dominates a loop step of a few hundred operations.  The
+    compiler's temporary files go to a private temporary directory.
+    """
+    import atexit
+    import os
+    import shutil
+    import tempfile
+
+    nw = step.size1_in(0)
+    w = ca.SX.sym("w", nw)
+    r = ca.SX.sym("r", 1, n_steps)
+    noise = ca.SX.sym("noise", 1, n_steps)
+    dither = ca.SX.sym("dither", step.size1_in(3), n_steps)
+    pp = ca.SX.sym("p_plant", step.size1_in(4))
+    pc = ca.SX.sym("p_ctrl", step.size1_in(5))
+    wk, ws, outs = w, [], []
+    for k in range(n_steps):
+        wk, o = step(wk, r[:, k], noise[:, k], dither[:, k], pp, pc)
+        ws.append(wk)
+        outs.append(o)
+    tmp = tempfile.mkdtemp(prefix="studio_jit_")
+    # the shared object stays loaded after its files are removed, so the directory goes at exit
+    # (CasADi's own clean-up runs after the exit handlers and would warn about missing files)
+    atexit.register(shutil.rmtree, tmp, True)
+    opts = {"jit": True, "compiler": "shell", "jit_name": "loop_chunk", "jit_cleanup": False,
+            "jit_options": {"flags": list(flags), "directory": tmp + os.sep, "cleanup": False}}
+    return ca.Function("loop_chunk", [w, r, noise, dither, pp, pc],
+                       [wk, ca.horzcat(*ws), ca.horzcat(*outs)],
+                       ["w", "r", "noise", "dither", "p_plant", "p_ctrl"],
+                       ["w_last", "w_next", "out"], opts)
+
+
+def chunked_horizon(chunk: ca.Function, step: ca.Function, n_samples: int,
+                    name: str = "loop") -> ca.Function:
+    """The horizon function of :func:`horizon` (same inputs and outputs) built from a compiled
+    ``chunk`` of ``L`` periods: ``ceil(N / L)`` chunks accumulated, the inputs padded with their
+    last column up to a whole number of chunks and the outputs cut back to ``N`` (the padding
+    comes after the horizon, so it cannot change it)."""
+    L = chunk.size2_in(1)
+    n_chunks = -(-n_samples // L)
+    pad = n_chunks * L - n_samples
+    acc = chunk.mapaccum(f"{name}_chunks", n_chunks, [0], [0])
+    ins = [ca.MX.sym(step.name_in(i), step.size1_in(i), n_samples if i in (1, 2, 3) else 1)
+           for i in range(step.n_in())]
+    ins[0] = ca.MX.sym(step.name_in(0), step.size1_in(0))
+    padded = list(ins)
+    if pad:
+        for i in (1, 2, 3):
+            padded[i] = ca.horzcat(ins[i], ca.repmat(ins[i][:, n_samples - 1], 1, pad))
+    _, w, out = acc(*padded)
+    return ca.Function(name, ins, [w[:, :n_samples], out[:, :n_samples]],
+                       [step.name_in(i) for i in range(step.n_in())],
                        [step.name_out(i) for i in range(step.n_out())])
 
 

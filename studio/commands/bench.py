@@ -124,12 +124,18 @@ def _controller(problem, io):
     return FeedForward(ctx)
 
 
-def _timed_call(f, args, n_state, S, n):
+def _timed_call(f, args, S, n):
     t0 = time.perf_counter()
-    w, out = f(*args)
-    out = np.array(out).reshape(4, S, n)
-    w = np.array(w)
+    out = np.array(f(*args)).reshape(4, S, n)
     return time.perf_counter() - t0, out
+
+
+def _outputs_only(F):
+    """The horizon function returning only ``out`` (x, y, u, u_cmd), not the loop state."""
+    import casadi as ca
+
+    ins = F.mx_in()
+    return ca.Function(f"{F.name()}_out", ins, [F(*ins)[1]])
 
 
 def _args(loop, rc, noise, dither, pp, pc):
@@ -212,21 +218,20 @@ def run_bench_sim(problem, *, n_scenarios: int = 64, duration_s: float | None = 
     studio["substeps"] = loop.substeps
     log(f"building the {'compiled' if jit else 'interpreted'} loop ({n} samples)")
     t0 = time.perf_counter()
-    F = loop.horizon_function(n)
+    F = _outputs_only(loop.horizon_function(n))
     studio["build_s"] = time.perf_counter() - t0
     studio["jit"] = bool(jit and loop.jit_error is None)
     studio["jit_error"] = loop.jit_error
     one = _args(loop, rc, noise, dither, pp_all[:, :1], pc_vec)
     times = []
     for _ in range(2):  # the first call also touches memory; report both and the best
-        dt, out1 = _timed_call(F, one, loop.n_state, 1, n)
+        dt, out1 = _timed_call(F, one, 1, n)
         times.append(dt)
     studio["single_s"] = min(times)
     studio["single_runs_s"] = times
     log(f"one scenario: {studio['single_s']:.3f} s; {len(scen)} scenarios on {threads} thread(s)")
     Fm = F.map(len(scen), "thread", threads) if threads > 1 else F.map(len(scen))
-    dt, outS = _timed_call(Fm, _args(loop, rc, noise, dither, pp_all, pc_vec), loop.n_state,
-                           len(scen), n)
+    dt, outS = _timed_call(Fm, _args(loop, rc, noise, dither, pp_all, pc_vec), len(scen), n)
     studio["batch_s"] = dt
     studio["batch_per_scenario_s"] = dt / len(scen)
     studio["batch_nominal_matches_single"] = bool(np.array_equal(outS[:, 0], out1[:, 0]))
@@ -238,9 +243,9 @@ def run_bench_sim(problem, *, n_scenarios: int = 64, duration_s: float | None = 
         log("timing the interpreted loop for comparison")
         loop_vm = ClosedLoop(plant, ctrl, io, problem.Ts_s, jit=False, **sim_opts)
         t0 = time.perf_counter()
-        Fv = loop_vm.horizon_function(n)
+        Fv = _outputs_only(loop_vm.horizon_function(n))
         studio["vm_build_s"] = time.perf_counter() - t0
-        dt, outv = _timed_call(Fv, one, loop.n_state, 1, n)
+        dt, outv = _timed_call(Fv, one, 1, n)
         studio["vm_single_s"] = dt
         studio["vm_max_abs_diff_m"] = float(np.max(np.abs(outv[0, 0] - x_studio)))
 
@@ -279,8 +284,9 @@ def run_bench_sim(problem, *, n_scenarios: int = 64, duration_s: float | None = 
         "ratios": ratios,
         "targets": targets,
         "notes": [
-            "Wall times in s; the studio's exclude building/compiling (build_s, reported), "
-            "include converting the outputs to numpy.",
+            "Wall times in s; the studio's exclude building/compiling (build_s, reported) and "
+            "include converting the outputs (x, y, u, u_cmd per sample; not the loop state) to "
+            "numpy.",
             "python-control is run on a shorter horizon than the studio and its wall time scaled "
             "per simulated second (wall_per_simulated_s); speedups compare time per simulated "
             "second.",
@@ -290,9 +296,12 @@ def run_bench_sim(problem, *, n_scenarios: int = 64, duration_s: float | None = 
             "right-hand side of the same plant with solve_ivp; 'default' is its default RK45 "
             "tolerance (rtol 1e-3), 'tight' LSODA with rtol 1e-8, atol 1e-14 m.",
             "Agreement: the studio's true position against python-control's on the same samples.",
-            "The batch runs the scenarios through a CasADi thread map; its ratio to one "
-            "scenario is bounded below by scenarios / threads when one scenario is already "
-            "compiled code.",
+            "The batch runs the scenarios through a CasADi thread map of the compiled loop.  "
+            "Once one scenario is compiled code its time is arithmetic, not overhead, so the "
+            "batch's ratio to one scenario cannot go below scenarios / threads (32 for 64 "
+            "scenarios on 2 CPUs), and on a loaded machine threads add little: the 10x target "
+            "for 64 scenarios is out of reach there.",
+            "Timings depend on the machine's load (environment.load_average).",
         ],
         "environment": {"python": platform.python_version(), "casadi": casadi.__version__,
                         "control": control.__version__, "scipy": scipy.__version__,

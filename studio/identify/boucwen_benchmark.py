@@ -14,14 +14,12 @@ output-error least squares.
 
 Identifiability
 ---------------
-Scaling ``z`` by a factor ``s`` maps ``(alpha, beta, gamma, delta)`` to ``(s alpha, beta / s^nu,
-gamma, delta)``, but ``z`` enters the mechanical equation unscaled, so ``alpha`` *is* identifiable;
-what is not is the split of ``beta`` against ``gamma`` and ``delta``: only the products
-``beta gamma`` and ``beta delta`` enter the equations.  The fit therefore fixes ``beta = 1``
-(a normalisation, not an estimate) and reports ``gamma`` and ``delta`` equal to the identifiable
-products ``beta gamma`` and ``beta delta`` (unit N^(1-nu)/m); the standard error of ``beta`` is
-reported as None.  To compare with the benchmark's documented values divide by any chosen
-``beta``.
+Only the products ``beta gamma`` and ``beta delta`` enter the equations, so seven numbers are
+identifiable: ``m, c, k, alpha, nu, beta gamma, beta delta`` (``z`` enters the force balance
+directly, which fixes its scale and so ``alpha``).  The fit therefore holds ``beta = 1`` (a
+normalisation, not an estimate) and reports ``gamma`` and ``delta`` equal to the products
+``beta gamma`` and ``beta delta`` (unit N^(1-nu)/m); the standard error of ``beta`` is None.  To
+compare with values given for another ``beta``, multiply theirs by it.
 
 Input reconstruction
 --------------------
@@ -31,6 +29,7 @@ that produced the data, and the error is large compared with the benchmark's bes
 results.  The training and multisine test inputs are periodic and band-limited (5-150 Hz), so the
 inter-sample values follow exactly from the FFT of one period (zero-padding the spectrum by an
 integer factor).  The sine sweep is not periodic; see :func:`fine_input` for its options.
+:func:`interpolation_study` measures the difference on the test sets.
 
 Units: SI throughout (N, m, s, kg, N s/m, N/m).
 """
@@ -54,8 +53,9 @@ from studio.models.plant import LinearParams, Plant
 __all__ = [
     "FS_HZ", "PERIOD_SAMPLES", "N_TRAIN_PERIODS", "DATA_ENV_VAR", "PARAM_NAMES",
     "PUBLISHED_RMS_M", "INTERPOLATIONS", "BenchmarkData", "default_data_path", "load_benchmark",
-    "fft_interpolate_periodic", "fine_input", "fit_chirp", "sample_columns", "BoucWenSimulator",
-    "BoucWenFit", "linear_start", "generic_start", "fit_boucwen", "simulate_test_sets",
+    "fft_interpolate_periodic", "fine_input", "fit_chirp", "input_columns", "sample_columns",
+    "BoucWenSimulator", "BoucWenFit", "linear_start", "generic_start", "fit_boucwen",
+    "simulate_test_sets",
     "PROBLEM_KEYS", "default_problem_path", "run_benchmark", "interpolation_study",
 ]
 
@@ -279,8 +279,10 @@ def fit_chirp(u, fs_Hz: float = FS_HZ):
     inst = np.gradient(phase, t) / (2 * np.pi)
     keep = slice(u.size // 10, u.size - u.size // 10)
     r0, f00 = np.polyfit(t[keep], inst[keep], 1)
-    phi0 = float(np.angle(np.exp(1j * (phase[keep][0] - 2 * np.pi * (f00 * t[keep][0]
-                                                                  + 0.5 * r0 * t[keep][0] ** 2)))))
+    # The analytic signal of sin(theta) is -i exp(i theta): its angle lags theta by pi/2.
+    t1 = t[keep][0]
+    phi0 = float(np.angle(np.exp(1j * (phase[keep][0] + np.pi / 2
+                                       - 2 * np.pi * (f00 * t1 + 0.5 * r0 * t1 ** 2)))))
 
     def res(q, n):
         a, f0, r, phi = q
@@ -315,11 +317,11 @@ def fine_input(u, factor: int, method: str = "fft", periodic: bool = True,
         Input samples, N (one period if ``periodic``).
     factor : int
         Points per sample ``L``; the simulator's input is piecewise linear between them.
-    method : {"fft", "linear", "zoh", "cubic", "chirp"}
+    method : {"fft", "linear", "cubic", "chirp"}
         ``fft``: band-limited; exact for a periodic signal; for a non-periodic record the signal
         is first extended to a smooth periodic one (see Notes).  ``linear``: the input linear
-        between samples (first-order hold).  ``zoh``: held constant over each sample.
-        ``cubic``: not-a-knot cubic spline through the samples.  ``chirp``: a linear sine sweep
+        between samples (first-order hold).  ``cubic``: not-a-knot (or periodic) cubic spline
+        through the samples.  ``chirp``: a linear sine sweep
         fitted to the samples (:func:`fit_chirp`); refused unless it reproduces them to 1e-6 of
         the amplitude.
     periodic : bool
@@ -330,28 +332,27 @@ def fine_input(u, factor: int, method: str = "fft", periodic: bool = True,
     Returns
     -------
     numpy.ndarray, shape (N * L + 1,)
-        Values at ``t = j Ts / L``, ``j = 0 .. N L``; with ``zoh`` the last point of each sample
-        repeats its first, which the simulator reads as a held value (the next sample starts a
-        new hold).  For ``periodic`` the last point equals the first.
+        Values at ``t = j Ts / L``, ``j = 0 .. N L``.  For ``periodic`` the last point equals
+        the first.  A zero-order hold is discontinuous at the samples and has no fine grid; see
+        :func:`input_columns`.
 
     Notes
     -----
     For a non-periodic ``fft`` the record is extended by 2048 samples that blend, with a
-    raised-cosine weight, a linear-prediction continuation of its end into a backward
+    C-infinity weight, a linear-prediction continuation of its end into a backward
     continuation of its start, so the extended record is periodic and smooth; the spectrum is then
     zero-padded.  The blend only touches the padding, which is discarded.  On the benchmark's
-    sine sweep this reproduces the exact sweep between samples to about 1e-5 N (of 40 N), see
-    :func:`fit_chirp`.  Without ``periodic``, ``linear`` and ``cubic`` hold the last sample over
+    sine sweep this reproduces the analytic sweep that the samples follow (:func:`fit_chirp`)
+    to 1e-9 N of 40 N between the samples, as close as the samples themselves follow it.
+    Without ``periodic``, ``linear`` and ``cubic`` hold the last sample over
     the final interval (which only feeds the state after the last sample).
     """
     u = np.asarray(u, dtype=float).ravel()
     L = int(factor)
     n = u.size
     if method == "zoh":
-        if periodic:
-            fine = np.repeat(u, L)
-            return np.concatenate([fine, fine[:1]])
-        return np.concatenate([np.repeat(u, L), u[-1:]])
+        raise StudioError("a zero-order hold has no fine grid (it jumps at the samples); use "
+                          "input_columns(..., method='zoh')")
     if method == "linear":
         t = np.arange(n + 1) if periodic else np.arange(n)
         vals = np.concatenate([u, u[:1]]) if periodic else u
@@ -381,8 +382,10 @@ def fine_input(u, factor: int, method: str = "fft", periodic: bool = True,
     npad = 2048
     fwd = _ar_extend(u, npad)
     bwd = _ar_extend(u[::-1], npad)[::-1]  # bwd[-j] continues u to j samples before u[0]
-    k = np.arange(npad)
-    w = 0.5 * (1 + np.cos(np.pi * (k + 0.5) / npad))  # 1 -> 0 across the padding, smoothly
+    x = (np.arange(npad) + 0.5) / npad
+    # A C-infinity step from 1 to 0 (a raised cosine's curvature jump at the ends would ring).
+    g1, g0 = np.exp(-1.0 / (1.0 - x)), np.exp(-1.0 / x)
+    w = g1 / (g1 + g0)
     ext = np.concatenate([u, w * fwd + (1 - w) * bwd])
     return fft_interpolate_periodic(ext, L)[:n * L + 1]
 
@@ -592,6 +595,43 @@ class BoucWenSimulator:
         return out[0], out[1:].T
 
 
+def input_columns(u, factor: int, method: str = "fft", periodic: bool = True, start: int = 0,
+                  count: int | None = None, fs_Hz: float = FS_HZ) -> np.ndarray:
+    """The per-sample input columns :class:`BoucWenSimulator` takes, for any reconstruction.
+
+    Parameters
+    ----------
+    u : array_like, shape (N,)
+        Input samples, N (one period if ``periodic``).
+    factor : int
+        Fine points per sample ``L``.
+    method : {"fft", "linear", "zoh", "cubic", "chirp"}
+        See :func:`fine_input`; ``zoh`` holds ``u[k]`` over the whole sample ``k``.
+    periodic : bool
+        ``u`` is one period; ``start`` and ``count`` may then run over several periods.
+    start, count : int
+        First sample and number of samples (default: to the end of ``u``).
+    fs_Hz : float
+        Sampling rate, Hz.
+
+    Returns
+    -------
+    numpy.ndarray, shape (factor + 1, count)
+        Column ``j``: the input on the fine grid from sample ``start + j`` to the next, N.
+    """
+    u = np.asarray(u, dtype=float).ravel()
+    L = int(factor)
+    n = u.size
+    if count is None:
+        count = n - start
+    if method == "zoh":
+        k = start + np.arange(count)
+        k = k % n if periodic else np.minimum(k, n - 1)
+        return np.repeat(u[k][None, :], L + 1, axis=0)
+    fine = fine_input(u, L, method, periodic=periodic, fs_Hz=fs_Hz)
+    return sample_columns(fine, L, start, count, period=n if periodic else None)
+
+
 def sample_columns(fine: np.ndarray, factor: int, start: int = 0, count: int | None = None,
                    period: int | None = None) -> np.ndarray:
     """Cut a fine-grid input into the per-sample columns :class:`BoucWenSimulator` takes.
@@ -744,12 +784,11 @@ class BoucWenFit:
 
 
 def _periodic_sim_setup(u_period, factor, method, transient):
-    fine = fine_input(u_period, factor, method, periodic=True)
     P = len(u_period)
     # Start from rest ``transient`` samples before the compared period: the input is periodic,
     # so this is the same as simulating the end of a previous period.
-    cols = sample_columns(fine, factor, start=P - transient, count=transient + P, period=P)
-    return cols
+    return input_columns(u_period, factor, method, True, start=P - transient,
+                         count=transient + P)
 
 
 def _standard_errors(J, r, Y, ybar, n_free: int, smooth_bins: int = 65):
@@ -876,7 +915,8 @@ def fit_boucwen(u, y, period: int = PERIOD_SAMPLES, drop_periods: int = 1, *,
     free = tuple(free)
     sim = simulator or BoucWenSimulator(factor, substeps, free, fs_Hz, jit)
     if sim.free != free or sim.factor != factor or sim.substeps != substeps:
-        raise StudioError("the simulator's factor, substeps or free parameters differ from the fit's")
+        raise StudioError("the simulator's factor, substeps or free parameters differ from the "
+                          "fit's")
     transient = min(P, 2048) if transient is None else int(transient)
     cols = _periodic_sim_setup(u_per, factor, interpolation, transient)
 
@@ -948,7 +988,8 @@ def fit_boucwen(u, y, period: int = PERIOD_SAMPLES, drop_periods: int = 1, *,
     e = e - e.mean()
     acf = [float(np.dot(e[:-j], e[j:]) / np.dot(e, e)) for j in (1, 2, 3)]
     return BoucWenFit(params=params, stderr=stderr, start=start, rms_m=rms,
-                      noise_std_m=noise_std, residual_std_m=float(math.sqrt(ssr_full / (n_kept * P))),
+                      noise_std_m=noise_std,
+                      residual_std_m=float(math.sqrt(ssr_full / (n_kept * P))),
                       nfev=counts["f"], njev=counts["j"] + 1, wall_s=time.perf_counter() - t0,
                       cpu_s=time.process_time() - c0, residual_acf=acf,
                       stderr_white=stderr_white,
@@ -1002,14 +1043,14 @@ def simulate_test_sets(params: dict, data: BenchmarkData, factor: int = 10, subs
             out["multisine"] = None
         else:
             P = data.u_multisine_N.size
-            fine = fine_input(data.u_multisine_N, L, interpolation, periodic=True,
-                              fs_Hz=data.fs_Hz)
-            yh = sim.simulate(sample_columns(fine, L, 0, periods * P, period=P), params)[-P:]
+            cols = input_columns(data.u_multisine_N, L, interpolation, True, 0, periods * P,
+                                 data.fs_Hz)
+            yh = sim.simulate(cols, params)[-P:]
             sims["multisine"] = yh
             out["multisine"] = float(np.sqrt(np.mean((yh - data.y_multisine_m) ** 2)))
     if "sinesweep" in which:
-        fine = fine_input(data.u_sinesweep_N, L, interpolation, periodic=False, fs_Hz=data.fs_Hz)
-        yh = sim.simulate(sample_columns(fine, L, 0, data.u_sinesweep_N.size), params)
+        cols = input_columns(data.u_sinesweep_N, L, interpolation, False, fs_Hz=data.fs_Hz)
+        yh = sim.simulate(cols, params)
         sims["sinesweep"] = yh
         out["sinesweep"] = float(np.sqrt(np.mean((yh - data.y_sinesweep_m) ** 2)))
     if return_outputs:
@@ -1129,9 +1170,9 @@ def run_benchmark(problem_path=None, data_path=None, study: bool = True,
     say(f"test RMS {test}")
     # The fit compares one simulated period after a short transient; check that the state had
     # indeed been forgotten by comparing with a simulation one period longer.
-    fine = fine_input(data.u_train_N[:P], s["factor"], s["interpolation"], periodic=True)
-    y_long = test_sim.simulate(sample_columns(fine, s["factor"], P - s["transient"],
-                                              s["transient"] + 2 * P, period=P), fit.params)
+    y_long = test_sim.simulate(input_columns(data.u_train_N[:P], s["factor"], s["interpolation"],
+                                             True, P - s["transient"], s["transient"] + 2 * P),
+                               fit.params)
     transient_err = float(np.max(np.abs(y_long[-P:] - y_long[s["transient"]:s["transient"] + P])))
 
     result = {
@@ -1169,7 +1210,22 @@ def run_benchmark(problem_path=None, data_path=None, study: bool = True,
     if study:
         result["interpolation_study"] = interpolation_study(fit, data, s, sim, test_sim, say)
     result["total_wall_s"] = time.perf_counter() - t_all
-    return result
+    return _json_ready(result)
+
+
+def _json_ready(obj):
+    # Strict JSON has no NaN or Infinity (a singular Jacobian gives NaN standard errors): null.
+    if isinstance(obj, dict):
+        return {k: _json_ready(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_ready(v) for v in obj]
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj
 
 
 def interpolation_study(fit: BoucWenFit, data: BenchmarkData, settings: dict,

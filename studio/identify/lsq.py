@@ -24,21 +24,26 @@ whose state is proportional to ``alpha_d``) once the hysteresis state ``q`` is c
 low-pass filtered measured displacement (Dahl) or the measured voltage (Bouc-Wen).  The remaining
 hysteresis parameters (``a1, a2``; ``beta, gamma``) are scanned on a logarithmic grid around the
 start, and the best few grid points are solved again as a convex problem (cvxpy) with the signs
-of the physics imposed.  When every coefficient of the equation is free, the equation is
-homogeneous and ``T`` is held at its start value (the record fixes only ratios, see below).
+of the physics imposed.  When ``M, D, K, T`` are all free, the equation is homogeneous up to a
+hysteretic force of a few per cent, drowned by the derivative errors of a sampled record, so
+``T`` is held at its start value there (the record fixes only ratios reliably, see below).  The
+low-pass cutoff follows the input's band (:func:`auto_cutoff`), which keeps sensor noise from
+counting as travel in the Dahl state.
 
 Identifiability
 ---------------
 The plant output is unchanged when ``M, D, K, T`` (and the force coefficients of Dahl models) are
 all multiplied by the same factor: fitting all of them leaves one direction undetermined, which
-the report flags (a relative singular value near 1e-16).  Hold one of them (``K`` or ``T``) at
-its problem value.
+the report flags (a relative singular value near 1e-14).  Hold one of them (``K`` or ``T``) at
+its problem value.  Even with the hysteresis parameters held, the thesis' plant fixes the scale
+only through its small hysteretic force: ``D, K, T`` then correlate above 0.999 (reported).
 """
 
 from __future__ import annotations
 
 import math
 import time
+import warnings
 
 import casadi as ca
 import numpy as np
@@ -54,6 +59,7 @@ from studio.identify.model import (
     _cost_window,
     covariance_report,
     default_substeps,
+    identifiability_message,
     make_plant,
     resolve_fit,
     with_params,
@@ -160,7 +166,9 @@ def _hysteresis_paths(hyst, w: np.ndarray, ph: np.ndarray, substeps: int = 4,
     Nm = moves.size
     acc = adv.mapaccum("eqerr_path", Nm)
     q0 = np.full((nq, G), 1e-300)  # see OutputError.z0: keeps d|q|^n/dn finite at q = 0
-    out = np.asarray(acc(q0, moves[None, :], ph))
+    # Per-step inputs of a mapped function are G wide: each move is repeated for every set
+    # (a 1 x Nm row would be tiled, i.e. misread, by CasADi's broadcasting).
+    out = np.asarray(acc(q0, np.repeat(moves, G)[None, :], np.tile(ph, (1, Nm))))
     # out: nq x (Nm * G), block m (columns m*G .. m*G+G-1) holds the state after move m
     Qm = np.concatenate([q0.T[:, None, :], out.reshape(nq, Nm, G).transpose(2, 1, 0)], axis=1)
     # Interpolate in travelled distance within the move each sample belongs to.
@@ -341,7 +349,11 @@ def equation_error(plant: Plant, record, fit, *, skip_s: float = 0.0,
                     cons.append(t[j] >= 0)
             prob = cp.Problem(cp.Minimize(cp.sum_squares(An @ t - b)), cons)
             try:
-                prob.solve()
+                with warnings.catch_warnings():
+                    # "Solution may be inaccurate": the point only starts the output-error fit,
+                    # which is judged on its own RMS.
+                    warnings.simplefilter("ignore")
+                    prob.solve()
             except cp.error.SolverError:
                 return math.inf, None, free, vals
             if t.value is None:
@@ -467,7 +479,13 @@ class LeastSquares:
     tol : float
         ``ftol`` and ``xtol`` of ``scipy.optimize.least_squares`` (relative).
     sign_eps : "problem", None or float
-        Sign of the hysteresis model: the problem's choice, exact (None), or ``tanh(v/eps)``.
+        Sign of the hysteresis model: the problem's choice, exact (None), or ``tanh(v/eps)``
+        (m/s, or V/s for a voltage-driven model).  The exact sign is fine for Gauss-Newton here
+        (``dq/dt`` carries the factor ``v``, so the output is continuous in the parameters).
+        Measured on the thesis' synthetic record (noise-free, exact sign): fitting with
+        ``eps = 1e-6`` m/s moves the estimates by 1e-5 relative, 1e-5 m/s by 8e-4 and 1e-4 m/s
+        by 7 % (along the weak scale direction).  On the real record smoothing did not cure the
+        chatter of a Dahl model with ``b0 != 0`` (see :mod:`studio.identify.compare`).
     substeps : int, optional
         RK4 sub-steps per sample (default from the start values' fastest pole).
     jit : "auto" or bool
@@ -640,7 +658,7 @@ class LeastSquares:
         r, J = oe.residual_jacobian(pf, c if nc else None)
         fit_rms = float(np.sqrt(np.mean(r ** 2)))
         unknowns = list(fit) + list(oe.ic_names)
-        cov = covariance_report(J, r, unknowns)
+        cov = covariance_report(J, r, unknowns, np.concatenate([pf, c if nc else []]))
 
         params = dict(zip(names, oe.full_params(pf)))
         est_plant = with_params(plant, {k: params[k] for k in fit})
@@ -663,7 +681,7 @@ class LeastSquares:
         not_id = [n for n in cov["not_identifiable"] if n in fit]
         not_id_ic = [n for n in cov["not_identifiable"] if n not in fit]
         if not_id:
-            messages.append(f"not identifiable from this record: {', '.join(not_id)}")
+            messages.append(identifiability_message(cov, fit))
         if not_id_ic:
             extra["initial_state_not_identifiable"] = not_id_ic
         messages.insert(0, sol.message.rstrip("."))

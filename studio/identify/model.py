@@ -20,9 +20,16 @@ Single shooting
 The residual is one simulation from the initial state (single shooting).  Every model of the
 studio is stable (the Dahl models in both directions, SPEC section 3; the mechanics are damped),
 so sensitivities stay bounded over long records and no shooting nodes are needed; multiple
-shooting would add ``n_state`` unknowns per node for nothing.  Measured: from the equation-error
-start, Gauss-Newton converges in a handful of iterations on the synthetic records of the tests
-and on the real record.
+shooting would add ``n_state`` unknowns per node.  Measured: on the synthetic records of the
+tests Gauss-Newton converges from 20-30 % off in 10-15 evaluations; on the real record the
+equation-error start is already within 10 % of the final RMS, and the remaining evaluations creep
+along poorly determined directions (which the report names).
+
+One caveat of single shooting with a displacement-driven Dahl model and quasi-static mechanics:
+if the mechanics settle within one integrator sub-step and the hysteretic stiffness exceeds
+``K``, the plant's explicit force coupling is unstable and trial points diverge (measured on the
+real record); :func:`default_substeps` keeps the sub-step at a quarter of the slower mechanical
+time constant, see :func:`quasi_static_mechanics`.
 
 Exact derivatives
 -----------------
@@ -66,6 +73,10 @@ __all__ = [
     "compile_function",
     "NOT_IDENTIFIABLE_CORRELATION",
     "NOT_IDENTIFIABLE_SV",
+    "SwarmFit",
+    "THESIS_BOUNDS",
+    "swarm_bounds",
+    "predict",
 ]
 
 #: Short names accepted by ``--fit`` for the linear parameters.
@@ -353,6 +364,23 @@ def _f(v):
     return v if math.isfinite(v) else None
 
 
+def _plain(obj):
+    """JSON-safe copy: numpy scalars and arrays to Python, non-finite floats to None."""
+    if isinstance(obj, dict):
+        return {str(k): _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _plain(obj.tolist())
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        return _f(obj)
+    return obj
+
+
 @dataclass
 class IdentResult:
     """Outcome of an identification.
@@ -436,11 +464,12 @@ class IdentResult:
         }
         if history:
             d["history"] = [[int(e), _f(c)] for e, c in np.asarray(self.history)]
-        d.update(self.extra)
+        d.update(_plain(self.extra))
         return d
 
 
-def covariance_report(J: np.ndarray, r: np.ndarray, names: list[str]) -> dict:
+def covariance_report(J: np.ndarray, r: np.ndarray, names: list[str],
+                      values=None) -> dict:
     """Standard errors, correlations and identifiability from a residual Jacobian.
 
     Parameters
@@ -451,6 +480,10 @@ def covariance_report(J: np.ndarray, r: np.ndarray, names: list[str]) -> dict:
         Residuals at the estimate (m).
     names : list of str
         Parameter names (columns of ``J``).
+    values : array_like, optional
+        The estimates: columns are then scaled to relative changes (``J |p|``), so the
+        scale invariance of ``M, D, K, T`` shows as a singular vector with equal components;
+        a zero value falls back to the column norm.
     Returns
     -------
     dict
@@ -460,14 +493,19 @@ def covariance_report(J: np.ndarray, r: np.ndarray, names: list[str]) -> dict:
     Notes
     -----
     ``cov = s^2 (J^T J)^+`` with ``s^2 = |r|^2 / (n_res - n_par)`` (white-noise assumption),
-    computed by the SVD of the column-normalised ``J`` so that parameters ten decades apart do
-    not ruin the conditioning.
+    computed by the SVD of the column-scaled ``J`` so that parameters ten decades apart do not
+    ruin the conditioning.
     """
     J = np.nan_to_num(np.asarray(J, dtype=float), nan=0.0, posinf=0.0, neginf=0.0)
     n, m = J.shape
-    col = np.linalg.norm(J, axis=0)
-    zero = col == 0
-    col_safe = np.where(zero, 1.0, col)
+    norms = np.linalg.norm(J, axis=0)
+    zero = norms == 0
+    if values is not None:
+        vals = np.abs(np.asarray(values, dtype=float))
+        col = np.where(vals > 0, 1.0 / np.where(vals > 0, vals, 1.0), norms)
+    else:
+        col = norms
+    col_safe = np.where(zero | (col == 0), 1.0, col)
     Jn = J / col_safe
     U, sv, Vt = np.linalg.svd(Jn, full_matrices=False)
     rel = sv / sv[0] if sv.size and sv[0] > 0 else np.zeros_like(sv)
@@ -488,17 +526,36 @@ def covariance_report(J: np.ndarray, r: np.ndarray, names: list[str]) -> dict:
     for k in np.flatnonzero(small):
         null.update(np.flatnonzero(np.abs(Vt[k]) > 0.1).tolist())
     bad = set(null)
+    pairs = []
     for i in range(m):
         for j in range(i + 1, m):
-            if abs(corr[i, j]) > NOT_IDENTIFIABLE_CORRELATION:
+            if abs(corr[i, j]) > NOT_IDENTIFIABLE_CORRELATION and i not in null and j not in null:
                 bad.update((i, j))
+                pairs.append((names[i], names[j], float(corr[i, j])))
     std = np.array([np.inf if i in null else s for i, s in enumerate(std)])
     return {
         "stderr": {nm: float(s) for nm, s in zip(names, std)},
         "correlation": corr.tolist(),
         "not_identifiable": [names[i] for i in sorted(bad)],
+        "null": [names[i] for i in sorted(null)],
+        "correlated": pairs,
         "singular_values": rel.tolist(),
     }
+
+
+def identifiability_message(cov: dict, keep: list[str]) -> str:
+    """One clause saying what the record does not determine ("" when everything is)."""
+    parts = []
+    null = [n for n in cov["null"] if n in keep]
+    if null:
+        smallest = min(cov["singular_values"]) if cov["singular_values"] else 0.0
+        parts.append(f"not identifiable from this record: {', '.join(null)} (a direction of "
+                     f"relative singular value {smallest:.1e})")
+    pairs = [f"{a}~{b} ({r:+.6f})" for a, b, r in cov["correlated"] if a in keep and b in keep]
+    if pairs:
+        parts.append("not separately identifiable, |correlation| > "
+                     f"{NOT_IDENTIFIABLE_CORRELATION}: {', '.join(pairs)}")
+    return "; ".join(parts)
 
 
 # -- the output-error model --------------------------------------------------------------------
@@ -648,6 +705,7 @@ class OutputError:
         return z
 
     def offset(self, c=None) -> float:
+        """The sensor offset (m) in the initial-state unknowns ``c`` (0 without them)."""
         return float(c[0]) if (self.estimate_initial_state and c is not None) else 0.0
 
     def simulate(self, p_fit=None, c=None) -> np.ndarray:
@@ -731,6 +789,221 @@ class OutputError:
         return cost
 
 
-def residual_offset(y_model: np.ndarray, y_meas: np.ndarray) -> float:
-    """The constant that minimises the RMS of ``y_model + c - y_meas`` (m)."""
-    return float(np.mean(y_meas - y_model))
+# -- particle swarm ----------------------------------------------------------------------------
+
+#: The thesis' PSO bounds (Chapter 2), SI units.
+THESIS_BOUNDS = {"M_kg": (0.1, 0.2), "D_Ns_per_m": (1000.0, 5000.0),
+                 "K_N_per_m": (1e4, 5e4), "T_N_per_V": (0.01, 0.1)}
+
+
+def swarm_bounds(fit: list[str], start: dict, bounds: dict | None = None):
+    """Box of the swarm: given bounds, else the thesis' for M, D, K, T, else a decade around.
+
+    The thesis' bounds are used for a linear parameter only when they contain the problem's
+    value (the real stage's parameters are orders of magnitude away from Table 1).  Others get
+    ``[v / 10, 10 v]`` around the problem's value ``v``, or ``[-1, 1]`` (SI units) when ``v = 0``.
+
+    Returns
+    -------
+    (lower, upper, notes) : numpy.ndarray, numpy.ndarray, list of str
+    """
+    user = {}
+    if bounds:
+        for k, (a, b) in bounds.items():
+            user[resolve_fit([k], list(start))[0]] = (float(a), float(b))
+    lo, hi, notes = [], [], []
+    for n in fit:
+        v = float(start[n])
+        if n in user:
+            a, b = user[n]
+        elif n in THESIS_BOUNDS and THESIS_BOUNDS[n][0] <= v <= THESIS_BOUNDS[n][1]:
+            a, b = THESIS_BOUNDS[n]
+        else:
+            if n in THESIS_BOUNDS:
+                notes.append(f"{n} = {v:.4g} outside the thesis bounds {THESIS_BOUNDS[n]}: "
+                             f"searching [v/10, 10 v]")
+            a, b = (sorted((v / 10.0, v * 10.0)) if v != 0 else (-1.0, 1.0))
+        if not a < b:
+            raise StudioError(f"bounds of {n}: need lower < upper, got ({a}, {b})", "bounds")
+        lo.append(a)
+        hi.append(b)
+    return np.array(lo), np.array(hi), notes
+
+
+class SwarmFit:
+    """Output-error fit by the thesis' particle swarm (:class:`studio.identify.pso.ParticleSwarm`).
+
+    The defaults are the thesis' settings: 10 particles, inertia 0.9 -> 0.4 over 500 iterations,
+    ``c1 = c2 = 2``, at most 2000 iterations, stop after 500 iterations without progress; the
+    thesis' bounds (see :func:`swarm_bounds`).  Every iteration evaluates all particles in ONE
+    call of the horizon function mapped over the swarm (:meth:`OutputError.batch_cost`).
+    ``__init__`` stores the options; :meth:`fit` does the work.
+
+    Parameters
+    ----------
+    model : str, optional
+        Hysteresis model; None: the problem's.
+    n_particles, max_iter, w_start, w_end, w_iterations, c1, c2, tol, stall_iterations, init
+        As :class:`~studio.identify.pso.ParticleSwarm` (``init``: "random" or "sobol").
+    seed : int or None
+        Seed of the swarm: the same seed gives the same result.
+    bounds : dict, optional
+        ``name -> (lower, upper)``, SI units.
+    skip_s : float
+        Seconds left out of the cost at the start of each record, s.
+    estimate_initial_state : bool
+        Remove the optimal constant offset inside the cost (the hysteresis memory stays at rest:
+        it is not a swarm variable); the reported initial state is then fitted with the
+        parameters frozen.
+    max_evaluations : int, optional
+        Budget of simulations.
+    progress : bool
+        Progress bar on stderr (only when stderr is a terminal).
+    sign_eps, substeps, jit
+        As :class:`~studio.identify.lsq.LeastSquares`; the default sub-steps are those of the
+        fastest corner of the box.
+    """
+
+    def __init__(self, model=None, n_particles: int = 10, max_iter: int = 2000,
+                 w_start: float = 0.9, w_end: float = 0.4, w_iterations: int = 500,
+                 c1: float = 2.0, c2: float = 2.0, tol: float = 1e-6,
+                 stall_iterations: int | None = 500, init: str = "random", seed=None,
+                 bounds: dict | None = None, skip_s: float = 0.0,
+                 estimate_initial_state: bool = False, max_evaluations: int | None = None,
+                 progress: bool = True, sign_eps="problem", substeps: int | None = None,
+                 jit="auto"):
+        self.model = model
+        self.n_particles = n_particles
+        self.max_iter = max_iter
+        self.w_start = w_start
+        self.w_end = w_end
+        self.w_iterations = w_iterations
+        self.c1 = c1
+        self.c2 = c2
+        self.tol = tol
+        self.stall_iterations = stall_iterations
+        self.init = init
+        self.seed = seed
+        self.bounds = bounds
+        self.skip_s = skip_s
+        self.estimate_initial_state = estimate_initial_state
+        self.max_evaluations = max_evaluations
+        self.progress = progress
+        self.sign_eps = sign_eps
+        self.substeps = substeps
+        self.jit = jit
+
+    def fit(self, problem_or_plant, record, fit=None, validation=None) -> IdentResult:
+        """Fit ``fit`` to ``record`` (see :meth:`LeastSquares.fit` for the arguments)."""
+        import itertools
+
+        from studio.identify.lsq import default_fit, validate
+        from studio.identify.pso import ParticleSwarm
+
+        t_start = time.perf_counter()
+        plant = make_plant(problem_or_plant, self.model, record, self.sign_eps)
+        names = plant.param_names
+        fit = resolve_fit(fit, names) if fit is not None else default_fit(problem_or_plant,
+                                                                          plant)
+        start = dict(zip(names, plant.param_vector()))
+        lo, hi, notes = swarm_bounds(fit, start, self.bounds)
+        substeps = self.substeps
+        if not substeps:
+            lin = [i for i, n in enumerate(fit) if n in PLANT_PARAM_NAMES]
+            corners = itertools.product(*[(lo[i], hi[i]) for i in lin]) if lin else [()]
+            substeps = max(default_substeps(with_params(plant, {fit[i]: v for i, v in
+                                                                zip(lin, c)}), record.Ts_s)
+                           for c in corners)
+        oe = OutputError(plant, record, fit, skip_s=self.skip_s,
+                         estimate_initial_state=self.estimate_initial_state,
+                         substeps=substeps, jit=self.jit)
+        t0 = time.perf_counter()
+        cost = oe.batch_cost(self.n_particles)
+        compile_s = time.perf_counter() - t0
+        swarm = ParticleSwarm(
+            n_particles=self.n_particles, w_start=self.w_start, w_end=self.w_end,
+            w_iterations=self.w_iterations, c1=self.c1, c2=self.c2, max_iter=self.max_iter,
+            tol=self.tol, stall_iterations=self.stall_iterations, init=self.init,
+            max_evaluations=self.max_evaluations, seed=self.seed, progress=self.progress)
+        res = swarm.minimize(cost, lo, hi)
+        n_swarm = oe.evaluations
+        pf = np.asarray(res.x, float)
+        c = None
+        if self.estimate_initial_state:
+            # The swarm removed the best constant offset inside its cost; the reported initial
+            # state (offset and hysteresis memory) is then fitted with the parameters frozen,
+            # as on a validation record.
+            from studio.identify.lsq import fit_initial_state
+
+            frozen = OutputError(with_params(plant, dict(zip(fit, pf))), record, [],
+                                 skip_s=self.skip_s, estimate_initial_state=True,
+                                 substeps=substeps, jit=self.jit)
+            c, _ = fit_initial_state(frozen)
+        # Standard errors from the Jacobian at the swarm's best point (one extra evaluation), so
+        # both methods are reported alike; at a point that is not a minimum they are indicative.
+        r, J = oe.residual_jacobian(pf, c)
+        unknowns = list(fit) + list(oe.ic_names)
+        cov = covariance_report(J, r, unknowns,
+                                np.concatenate([pf, c if c is not None else []]))
+        fit_rms = float(np.sqrt(np.mean(r ** 2)))
+        params = dict(zip(names, oe.full_params(pf)))
+        extra = {"compile_s": compile_s, "substeps": substeps, "skip_s": self.skip_s,
+                 "iterations": res.iterations, "status": res.status, "seed": self.seed,
+                 "init": self.init, "bounds": {n: [float(a), float(b)]
+                                               for n, a, b in zip(fit, lo, hi)},
+                 "swarm_wall_s": res.wall_s, "sign_eps": plant.sign_eps}
+        val_rms = None
+        if validation is not None:
+            val_rms, c_val = validate(with_params(plant, {k: params[k] for k in fit}), validation,
+                                      skip_s=self.skip_s,
+                                      estimate_initial_state=self.estimate_initial_state,
+                                      substeps=substeps, jit=self.jit)
+            if c_val is not None:
+                extra["validation_initial_state"] = dict(zip(oe.ic_names, c_val.tolist()))
+        fit_ids = [unknowns.index(n) for n in fit]
+        corr = np.asarray(cov["correlation"])[np.ix_(fit_ids, fit_ids)].tolist()
+        not_id = [n for n in cov["not_identifiable"] if n in fit]
+        msg = [res.message] + notes
+        if not_id:
+            msg.append(identifiability_message(cov, fit))
+        at_bound = [n for n, v, a, b in zip(fit, pf, lo, hi)
+                    if min(v - a, b - v) <= 1e-6 * (b - a)]
+        if at_bound:
+            msg.append(f"on a bound: {', '.join(at_bound)}")
+        return IdentResult(
+            method="pso", model=plant.hysteresis.name if plant.hysteresis else "none",
+            params={k: float(v) for k, v in params.items()}, fitted=list(fit),
+            stderr={k: cov["stderr"][k] for k in fit}, correlation=corr, not_identifiable=not_id,
+            initial_state=dict(zip(oe.ic_names, c.tolist())) if c is not None else {},
+            fit_rms_m=fit_rms, validation_rms_m=val_rms, evaluations=n_swarm,
+            wall_s=time.perf_counter() - t_start, converged=res.converged,
+            message="; ".join(msg), history=res.history,
+            singular_values=cov["singular_values"], extra=extra)
+
+
+def predict(problem_or_plant, record, result: IdentResult, *, skip_s: float = 0.0,
+            initial_state: dict | None = None, jit="auto") -> np.ndarray:
+    """Model output (m) at every sample of ``record`` with the parameters of ``result``.
+
+    Parameters
+    ----------
+    problem_or_plant : Problem or Plant
+        Gives the model structure (``result.model``) and the sign choice.
+    record : Record
+        The record to simulate.
+    result : IdentResult
+        Parameter values (every parameter of the model).
+    skip_s : float
+        Only used to size the cost window (s).
+    initial_state : dict, optional
+        ``offset_m, q1 ...`` (e.g. ``result.initial_state``); None: at rest.
+    """
+    plant = make_plant(problem_or_plant, result.model if result.model != "none" else None, record)
+    plant = with_params(plant, {k: v for k, v in result.params.items() if k in plant.param_names})
+    est = bool(initial_state)
+    oe = OutputError(plant, record, [], skip_s=skip_s, estimate_initial_state=est, jit=jit,
+                     substeps=result.extra.get("substeps"))
+    c = None
+    if est:
+        c = np.array([initial_state.get(n, 0.0) for n in oe.ic_names], dtype=float)
+    return oe.simulate(np.zeros(0), c)

@@ -18,6 +18,9 @@ from studio.models.hysteresis import Hysteresis
 
 PLANT_PARAM_NAMES = ["M_kg", "D_Ns_per_m", "K_N_per_m", "T_N_per_V"]
 
+#: RK4 steps (in the voltage domain) taken across one voltage jump of a voltage-driven model
+_JUMP_PIECES = 16
+
 
 @dataclass(frozen=True)
 class LinearParams:
@@ -206,8 +209,11 @@ class Plant:
         q0 = z[2:]
         from studio.models.hysteresis import sign
 
+        # ``eps`` is a rate width (m/s or V/s) but ``advance`` smooths the sign of an increment
+        # over the sub-step, so its width is ``eps h``: tanh(dw / (eps h)) = tanh(w_dot / eps)
+        eps_w = None if eps is None else eps * h
         if hy.driver == "u":
-            q1 = hy.advance(q0, u1 - u0, ph, eps)
+            q1 = hy.advance(q0, u1 - u0, ph, eps_w)
             fh0 = hy.force(q0, 0, ph, p[:4])
             fh1 = hy.force(q1, 0, ph, p[:4])
             f0, f1 = T * u0 - fh0, T * u1 - fh1
@@ -216,11 +222,11 @@ class Plant:
         fh0 = hy.force(q0, sign(z[1], eps), ph, p[:4])
         f0, f1 = T * u0 - fh0, T * u1 - fh0
         xv_pred = Phi @ xv + Gam * f0 + Gam2 * (f1 - f0) / h
-        q_pred = hy.advance(q0, xv_pred[0] - xv[0], ph, eps)
+        q_pred = hy.advance(q0, xv_pred[0] - xv[0], ph, eps_w)
         fh1 = hy.force(q_pred, sign(xv_pred[1], eps), ph, p[:4])
         f1 = T * u1 - fh1
         xv1 = Phi @ xv + Gam * f0 + Gam2 * (f1 - f0) / h
-        q1 = hy.advance(q0, xv1[0] - xv[0], ph, eps)
+        q1 = hy.advance(q0, xv1[0] - xv[0], ph, eps_w)
         return ca.vertcat(xv1, q1)
 
     def functions(self, Ts_s: float, substeps: int | None = None, integrator: str = "exp") -> dict:
@@ -282,7 +288,15 @@ class Plant:
             zk = zk + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
         step = ca.Function("plant_step", [z, u0, u1, p], [zk], ["z", "u0", "u1", "p"], ["z_next"])
         if self.voltage_driven:
-            qn = self.hysteresis.advance(z[2:], du, p[4:], eps)
+            # One RK4 step over a whole jump is only 4th order in (rate * du): a 5 V step of a
+            # Bouc-Wen model with beta + gamma = 0.04/V was off by 1e-5 relative.  The jump is
+            # split into _JUMP_PIECES equal steps (relative error < 1e-7 up to (beta+gamma)|du|
+            # = 0.8); the width eps / n keeps the smoothed sign tanh(du / eps) of the whole jump.
+            n_j = _JUMP_PIECES
+            eps_j = None if eps is None else eps / n_j
+            qn = z[2:]
+            for _ in range(n_j):
+                qn = self.hysteresis.advance(qn, du / n_j, p[4:], eps_j)
             zj = ca.vertcat(z[0], z[1], qn)
         else:
             zj = z

@@ -25,7 +25,7 @@ table { border-collapse: collapse; margin: .6rem 0 1.2rem; font-size: .92rem; }
 th, td { border: 1px solid #ccc; padding: .25rem .55rem; }
 th { background: #f0f0f0; }
 td.r { text-align: right; font-variant-numeric: tabular-nums; }
-caption { caption-side: top; text-align: left; font-style: italic; padding-bottom: .3rem; }
+p.caption { font-style: italic; margin-bottom: .2rem; }
 figure { margin: 1rem 0; }
 figure img { max-width: 100%; height: auto; border: 1px solid #ddd; }
 figcaption { font-style: italic; font-size: .9rem; }
@@ -105,9 +105,9 @@ def render_html(doc: Document) -> str:
             body.append("<ul>" + "".join(f"<li>{_inline(i)}</li>" for i in b.items) + "</ul>")
         elif isinstance(b, Table):
             align = list(b.align) + ["l"] * (len(b.columns) - len(b.align))
-            rows = ["<table>"]
-            if b.caption:
-                rows.append(f"<caption>{_inline(b.caption)}</caption>")
+            # The caption as a paragraph above the table: a <caption> wraps to the table's
+            # width, which for a narrow table of numbers is a column of words.
+            rows = [f'<p class="caption">{_inline(b.caption)}</p>' if b.caption else "", "<table>"]
             rows.append("<thead><tr>" + "".join(f"<th>{_inline(c)}</th>" for c in b.columns)
                         + "</tr></thead><tbody>")
             for row in b.rows:

@@ -13,7 +13,8 @@ therefore taken over a canonical form of the results:
   vectorised library call may cause, while any real change of a result shows;
 - NaN and infinities as the strings ``"nan"``, ``"inf"``, ``"-inf"``; integers as integers,
   booleans as booleans; strings are kept (they name things) except those dropped below;
-- timing keys (:data:`TIMING_KEYS`: wall times, compile and solve times) are dropped, and so are
+- timing keys (:data:`TIMING_KEYS` and keys ending in ``_<timing key>``: wall times, compile and
+  solve times) are dropped, and so are
   the keys of :data:`VOLATILE_KEYS` (file paths, compiler command lines and their messages),
   which depend on where and when a run happened, not on what it computed.
 
@@ -35,9 +36,10 @@ import numpy as np
 #: significant digits of floats in the canonical form (see the module docstring)
 SIGNIFICANT_DIGITS = 12
 
-#: keys whose values are durations of the run, not results (dropped before hashing)
-TIMING_KEYS = frozenset({"wall_s", "compile_s", "solve_s", "total_wall_s", "elapsed_s",
-                         "duration_wall_s", "build_s", "verify_s"})
+#: keys whose values are durations of the run, not results (dropped before hashing), and the
+#: endings that mark such keys (``swarm_wall_s``, ``sil_compile_s``)
+TIMING_KEYS = frozenset({"wall_s", "compile_s", "solve_s", "elapsed_s", "build_s", "verify_s"})
+TIMING_SUFFIXES = tuple(f"_{k}" for k in sorted(TIMING_KEYS))
 
 #: keys whose values depend on the machine or the moment, not on the computation
 VOLATILE_KEYS = frozenset({"out_dir", "files", "library", "command", "stderr", "stdout",
@@ -63,8 +65,7 @@ def canonical(obj):
         ones, and timing and volatile keys removed.
     """
     if isinstance(obj, dict):
-        return {str(k): canonical(v) for k, v in obj.items()
-                if str(k) not in TIMING_KEYS and str(k) not in VOLATILE_KEYS}
+        return {str(k): canonical(v) for k, v in obj.items() if not _dropped(str(k))}
     if isinstance(obj, (list, tuple)):
         return [canonical(v) for v in obj]
     if isinstance(obj, np.ndarray):
@@ -83,6 +84,10 @@ def canonical(obj):
             return "0"  # -0.0 and 0.0 are the same result
         return format(v, f".{SIGNIFICANT_DIGITS}g")
     return obj
+
+
+def _dropped(key: str) -> bool:
+    return key in TIMING_KEYS or key.endswith(TIMING_SUFFIXES) or key in VOLATILE_KEYS
 
 
 def canonical_json(obj) -> str:
@@ -229,7 +234,8 @@ def build_manifest(*, problem, stages: list[dict], total_wall_s: float, results:
         "hash": {
             "method": (f"sha256 of canonical JSON: sorted keys, no whitespace, floats to "
                        f"{SIGNIFICANT_DIGITS} significant digits, NaN/inf as strings, timing keys "
-                       f"{sorted(TIMING_KEYS)} and volatile keys {sorted(VOLATILE_KEYS)} removed "
+                       f"{sorted(TIMING_KEYS)} (and keys ending in _<timing key>) and volatile "
+                       f"keys {sorted(VOLATILE_KEYS)} removed "
                        "(studio.report.manifest.numeric_hash)"),
             "results": numeric_hash(results),
             "sections": {k: numeric_hash(v) for k, v in sorted(results.items())},

@@ -1,0 +1,216 @@
+"""Tests of studio.simulate: scenarios at once, the I/O chain, the row-k convention.
+
+The thesis problem is shortened to a few hundred samples; the chain's effects (DAC and ADC
+steps, clips, one sample of delay, noise) are checked on the arrays the simulation returns.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from studio.controllers.open_loop import OpenLoopVoltage, StaticInverse
+from studio.problem import load_problem
+from studio.simulate import ClosedLoop, IOChain, SimResult, control_context, simulate
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def short(problem, duration_s):
+    return dataclasses.replace(problem, reference=dataclasses.replace(problem.reference,
+                                                                      duration_s=duration_s))
+
+
+@pytest.fixture(scope="module")
+def thesis():
+    return load_problem(ROOT / "problems" / "thesis.toml")
+
+
+@pytest.fixture(scope="module")
+def thesis_short(thesis):
+    return short(thesis, 0.05)  # 501 samples at 10 kHz
+
+
+def voltage_run(problem, u, io):
+    ctrl = OpenLoopVoltage(control_context(problem, io))
+    t = np.arange(len(u)) * problem.Ts_s
+    return simulate(problem, ctrl, io=io, r_ctrl=np.asarray(u, float), t_s=t)
+
+
+# -- scenarios ----------------------------------------------------------------------------------
+
+def test_scenarios_at_once_match_one_by_one(thesis_short):
+    scen = thesis_short.scenarios()
+    assert len(scen) == 9
+    together = simulate(thesis_short, scenarios=scen)
+    assert together.x_m.shape == (9, thesis_short.time_s().size)
+    for i, s in enumerate(scen):
+        alone = simulate(thesis_short, scenarios=[s])
+        np.testing.assert_allclose(together.x_m[i], alone.x_m[0], rtol=1e-13, atol=1e-20)
+        np.testing.assert_array_equal(together.u_V[i], alone.u_V[0])
+        np.testing.assert_array_equal(together.y_m[i], alone.y_m[0])
+        assert together.scenario(i).scenarios == [s]
+    # the variations do change the response (stiffness -2 % moves the stage by ~2 %)
+    spread = np.ptp(together.x_m[:, -1]) / abs(together.x_m[0, -1])
+    assert 0.02 < spread < 0.1
+
+
+# -- the I/O chain ---------------------------------------------------------------------------
+
+def test_dac_quantisation_and_voltage_clip(thesis_short):
+    """16-bit DAC over +-10 V behind a x10 amplifier: steps of 20 V / 2^16 * 10 at the actuator;
+    a command above 100 V is clipped by the DAC range (10 V * 10), below -20 V by the amplifier."""
+    io = IOChain.from_problem(thesis_short)
+    lsb_act = io.amplifier_gain * io.dac_lsb_V
+    assert lsb_act == pytest.approx(10 * 20.0 / 2 ** 16)
+    n = 200
+    u_cmd = np.linspace(-50.0, 150.0, n)
+    res = voltage_run(thesis_short, u_cmd, io)
+    u = res.u_V[0]
+    # one sample of computation delay: the command of sample k is applied from sample k + 1
+    assert u[0] == 0.0
+    applied_cmd = np.clip(u_cmd[:-1], -20.0, 100.0)
+    np.testing.assert_allclose(u[1:], applied_cmd, rtol=0, atol=0.5 * lsb_act + 1e-12)
+    inside = (u > -20.0) & (u < 100.0)  # the amplifier's clip is not on the DAC's grid
+    assert inside.sum() > 100
+    steps = u[inside] / lsb_act
+    np.testing.assert_allclose(steps, np.round(steps), rtol=0, atol=1e-9)
+    assert u.min() == pytest.approx(-20.0) and u.max() == pytest.approx(100.0, abs=lsb_act)
+    assert np.all(u >= -20.0) and np.all(u <= 100.0)
+    np.testing.assert_array_equal(res.u_cmd_V[0], u_cmd)  # the command is reported unclipped
+
+
+def test_adc_quantisation_range_and_noise(thesis):
+    """16-bit ADC over [-50, 150] um: measurements on the 3.05 nm grid, clipped to the range; the
+    measurement error is the 1 nm noise plus the LSB/sqrt(12) quantisation."""
+    prob = short(thesis, 0.5)
+    io = IOChain.from_problem(prob)
+    res = simulate(prob)  # static inverse of the benchmark reference, full chain
+    y, x = res.y_m[0], res.x_m[0]
+    lsb = io.adc_lsb_m
+    assert lsb == pytest.approx(200e-6 / 2 ** 16)
+    np.testing.assert_allclose(y / lsb, np.round(y / lsb), rtol=0, atol=1e-6)
+    err = y - x
+    expect = np.sqrt(io.noise_rms_m ** 2 + lsb ** 2 / 12)
+    assert np.std(err) == pytest.approx(expect, rel=0.03)
+    assert abs(np.mean(err)) < 0.1 * expect
+    # noise alone, without the ADC: RMS as configured
+    io_n = IOChain(noise_rms_m=5e-9)
+    res_n = voltage_run(prob, 30.0 * np.ones(prob.time_s().size), io_n)
+    e = res_n.y_m[0] - res_n.x_m[0]
+    assert np.sqrt(np.mean(e ** 2)) == pytest.approx(5e-9, rel=0.03)
+    # range clip: a position beyond 150 um reads 150 um
+    io_r = dataclasses.replace(IOChain.from_problem(prob), delay_samples=0)
+    res_r = voltage_run(prob, 100.0 * np.ones(3000), io_r)  # 100 V -> 180 um static
+    assert res_r.x_m[0, -1] > 150e-6
+    assert res_r.y_m[0].max() == pytest.approx(150e-6, abs=lsb)
+
+
+def test_one_sample_delay_is_visible_in_the_output(thesis_short):
+    u = np.full(20, 40.0)
+    direct = voltage_run(thesis_short, u, IOChain.direct())
+    delayed = voltage_run(thesis_short, u, dataclasses.replace(IOChain.direct(), delay_samples=1))
+    x0, x1 = direct.x_m[0], delayed.x_m[0]
+    assert x0[0] == 0.0 and x0[1] > 0.0          # row 1 already shows the voltage of row 0
+    assert x1[0] == 0.0 and x1[1] == 0.0 and x1[2] > 0.0
+    np.testing.assert_allclose(x1[1:], x0[:-1], rtol=1e-14, atol=0)  # shifted by one sample
+    assert delayed.u_V[0, 0] == 0.0 and np.all(delayed.u_V[0, 1:] == 40.0)
+    # the problem's own chain has one sample of delay as well
+    assert IOChain.from_problem(thesis_short).delay_samples == 1
+
+
+def test_ideal_chain_keeps_only_the_limits(thesis_short):
+    io = IOChain.from_problem(thesis_short, ideal=True)
+    assert io.dac_lsb_V is None and io.adc_lsb_m is None and io.noise_rms_m == 0
+    assert io.delay_samples == 0 and io.u_min_V == -20.0 and io.u_max_V == 100.0
+    res = voltage_run(thesis_short, np.linspace(0, 130, 50), io)
+    assert res.u_V.max() == 100.0
+    np.testing.assert_array_equal(res.y_m, res.x_m)
+
+
+# -- result conventions ----------------------------------------------------------------------
+
+def test_row_k_convention(thesis_short):
+    """Row 0 is the initial state; row k + 1 is one plant step from row k under u_V[k]."""
+    res = simulate(thesis_short)
+    assert isinstance(res, SimResult)
+    n = thesis_short.time_s().size
+    assert res.t_s.shape == (n,) and res.x_m.shape == (1, n) and res.states.shape == (1, 4, n)
+    np.testing.assert_array_equal(res.states[0, :, 0], 0.0)
+    np.testing.assert_array_equal(res.x_m[0], res.states[0, 0])
+    plant = thesis_short.plant()
+    f = plant.functions(thesis_short.Ts_s, None, thesis_short.simulation.integrator)
+    p = plant.param_vector()
+    for k in (0, 1, 17, 250, n - 2):
+        z_next = np.array(f["step"](res.states[0, :, k], res.u_V[0, k], res.u_V[0, k], p)).ravel()
+        np.testing.assert_allclose(z_next, res.states[0, :, k + 1], rtol=1e-13, atol=1e-22)
+    np.testing.assert_array_equal(res.r_m, thesis_short.reference_m(res.t_s))
+    assert res.e_m.shape == (1, n)
+    d = res.to_dict()
+    assert d["controller"] == "static-inverse" and len(d["x_m"][0]) == n
+
+
+def test_seeded_noise_is_reproducible(thesis_short):
+    a = simulate(thesis_short, seed=1)
+    b = simulate(thesis_short, seed=1)
+    c = simulate(thesis_short, seed=2)
+    np.testing.assert_array_equal(a.y_m, b.y_m)
+    assert not np.array_equal(a.y_m, c.y_m)
+    np.testing.assert_array_equal(a.x_m, c.x_m)  # open loop: noise does not reach the stage
+
+
+def test_static_inverse_is_the_open_loop_voltage(thesis_short):
+    ctrl = StaticInverse(control_context(thesis_short))
+    res = simulate(thesis_short, ctrl, io=IOChain.direct())
+    K, T = thesis_short.linear.K_N_per_m, thesis_short.linear.T_N_per_V
+    np.testing.assert_allclose(res.u_V[0], np.clip(K * res.r_m / T, -20, 100), rtol=1e-14)
+
+
+def test_closed_loop_run_shapes(thesis_short):
+    io = IOChain.from_problem(thesis_short)
+    ctrl = StaticInverse(control_context(thesis_short, io))
+    loop = ClosedLoop(thesis_short.plant(), ctrl, io, thesis_short.Ts_s)
+    assert loop.n_state == 4 + 0 + 1 + 1
+    n = 30
+    w, out = loop.run(np.full(n, 1e-5), np.zeros(n), np.zeros((2, n)),
+                      thesis_short.plant().param_vector(), ctrl.param_vector())
+    assert w.shape == (1, loop.n_state, n) and out.shape == (1, 4, n)
+
+
+# -- the compiled loop -----------------------------------------------------------------------
+
+def _loop_run(problem, jit, chunk=25, n=53):
+    io = IOChain.from_problem(problem)
+    ctrl = StaticInverse(control_context(problem, io))
+    loop = ClosedLoop(problem.plant(), ctrl, io, problem.Ts_s, jit=jit, jit_chunk=chunk)
+    t = np.arange(n) * problem.Ts_s
+    rng = np.random.default_rng(0)
+    w, out = loop.run(problem.reference_m(t), 1e-9 * rng.standard_normal(n),
+                      rng.uniform(-0.5, 0.5, (2, n)), problem.plant().param_vector(),
+                      ctrl.param_vector())
+    return loop, w, out
+
+
+def test_jit_loop_is_identical_to_the_interpreter(thesis_short):
+    """Compiled in chunks of 7 periods over 53 samples (a partial last chunk, padded)."""
+    _, w0, out0 = _loop_run(thesis_short, jit=False)
+    loop, w1, out1 = _loop_run(thesis_short, jit=True, chunk=7)
+    assert loop.jit_error is None
+    np.testing.assert_array_equal(out1, out0)
+    np.testing.assert_array_equal(w1, w0)
+
+
+def test_jit_falls_back_to_the_interpreter(thesis_short, monkeypatch):
+    import studio.simulate as sim
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("compiler exploded\nno such compiler")
+
+    monkeypatch.setattr(sim, "compile_chunk", broken)
+    _, _, out0 = _loop_run(thesis_short, jit=False)
+    loop, _, out1 = _loop_run(thesis_short, jit=True)
+    assert loop.jit_error is not None and "no such compiler" in loop.jit_error
+    np.testing.assert_array_equal(out1, out0)
