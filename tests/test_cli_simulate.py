@@ -338,3 +338,46 @@ def test_bench_delegate_gets_its_options(tmp_path, capsys, monkeypatch):
                          "--max-iter", 7)
     assert code == 0
     assert calls["mapping"]["seed"] == 3 and calls["mapping"]["max_iter"] == 7
+
+
+# -- closed loop from the command line -------------------------------------------------------
+
+def test_simulate_controller_writes_closed_loop_columns(tmp_path, capsys):
+    """--controller with a tuned-parameters file: the CSV holds t,r,x,y,u and its RMS equals the
+    one printed, recomputed here from the columns."""
+    import json
+
+    import numpy as np
+
+    from studio.cli import main
+    from studio.tune.params_file import FORMAT
+
+    params = tmp_path / "imc.json"
+    params.write_text(json.dumps({"format": FORMAT, "controller": "imc",
+                                  "options": {"filter_order": 2}, "params": {"lambda_s": 5e-4}}))
+    out = tmp_path / "loop.csv"
+    problem = str(Path(__file__).resolve().parents[1] / "problems" / "tiny.toml")
+    rc = main(["simulate", "--problem", problem, "--controller", "imc", "--params", str(params),
+               "--out", str(out), "--json"])
+    assert rc == 0
+    summary = json.loads(capsys.readouterr().out)
+    with open(out) as fh:
+        assert fh.readline().strip() == "t_s,r_m,x_m,y_m,u_V"
+    data = np.loadtxt(out, delimiter=",", skiprows=1)
+    rms = np.sqrt(np.mean((data[:, 1] - data[:, 2]) ** 2))
+    assert summary["rms_m"] == pytest.approx(rms, rel=1e-12)
+    assert data[0, 2] == 0.0  # row 0: the initial state
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--controller", "imc", "--filter-order", "1"], "filter_order"),
+    (["--controller", "nope"], "unknown controller"),
+    (["--params", "x.json"], "need --controller"),
+])
+def test_simulate_controller_errors_are_one_line(argv, needle, capsys):
+    from studio.cli import main
+
+    problem = str(Path(__file__).resolve().parents[1] / "problems" / "tiny.toml")
+    assert main(["simulate", "--problem", problem, *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert needle in err and "\n" not in err and "Traceback" not in err

@@ -27,7 +27,7 @@ def add_parser(sub):
     p.add_argument("--controllers", default=None,
                    help="comma-separated subset (default ff,ff-pid,imc,imc2dof,mimc,fuzzy)")
     p.add_argument("--filter-order", type=int, default=None, metavar="N",
-                   help="IMC-family filter order (default 2, or the problem's)")
+                   help="IMC-family filter order (default: the comparison designs, or the problem's)")
     p.add_argument("--tune-max-iter", type=int, default=None, metavar="N",
                    help="tuning iterations per controller (default: the problem's or the tuner's)")
     p.add_argument("--pso-max-iter", type=int, default=None, metavar="N",

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from studio.commands._common import add_force, add_json, add_problem, check_out_file, load
-from studio.errors import DataError
+from studio.errors import DataError, StudioError
 
 __all__ = ["add_parser", "run", "run_simulation", "read_voltage", "simulation_summary",
            "VoltageRecord", "reference_period_s"]
@@ -251,6 +251,34 @@ def write_trajectory(path, result, force: bool = False) -> Path:
     return write_record(path, result.t_s, result.u_V[0], result.x_m[0], "u_V", force=force)
 
 
+def write_closed_loop(path, result) -> Path:
+    """Write the nominal scenario as CSV ``t_s,r_m,x_m,y_m,u_V`` atomically (``repr`` floats, so
+    a reload is bit-identical).  Row k holds x(t_k) and the voltage held over [t_k, t_k + Ts)."""
+    import numpy as np
+
+    from studio.commands._common import atomic_write_text
+
+    cols = [result.t_s, result.r_m, result.x_m[0], result.y_m[0], result.u_V[0]]
+    rows = ["t_s,r_m,x_m,y_m,u_V"] + [",".join(repr(float(v)) for v in row)
+                                       for row in np.column_stack(cols)]
+    return atomic_write_text(path, "\n".join(rows) + "\n", force=True)
+
+
+def _controller_from_args(problem, args):
+    from studio.tune.params_file import load_params
+    from studio.tune.tuner import build_controller
+
+    params, options = None, {}
+    if args.params:
+        doc = load_params(args.params, args.controller)
+        params, options = doc["params"], dict(doc["options"])
+        if args.filter_order is not None:
+            raise StudioError("--filter-order comes from the parameters file; drop one of them")
+    if args.filter_order is not None:
+        options["filter_order"] = args.filter_order
+    return build_controller(problem, args.controller, params, **options)
+
+
 def add_parser(sub):
     p = sub.add_parser(
         "simulate", help="simulate the stage in open loop or with a voltage file",
@@ -262,6 +290,16 @@ def add_parser(sub):
                    help="CSV t_s,u_V (uniform step, V at the actuator) to drive the stage with")
     p.add_argument("--out", metavar="FILE", default=None,
                    help="write t_s,u_V,x_m (true position; row 0 = initial state)")
+    p.add_argument("--controller", default=None, metavar="NAME",
+                   help="closed loop with this controller (ff, ff-pid, pid, imc, imc2dof, mimc, "
+                        "fuzzy); --out then writes t_s,r_m,x_m,y_m,u_V")
+    p.add_argument("--params", default=None, metavar="FILE",
+                   help="tuned parameters (JSON from 'studio tune --out'); default: the "
+                        "controller's defaults")
+    p.add_argument("--filter-order", type=int, default=None, metavar="N",
+                   help="IMC filter order (without --params)")
+    p.add_argument("--scenarios", action="store_true",
+                   help="simulate the whole parameter-variation set (nominal first)")
     p.add_argument("--seed", type=int, default=None, help="sensor-noise seed (default: problem's)")
     add_force(p)
     add_json(p)
@@ -276,16 +314,30 @@ def run(args) -> int:
     voltage = None
     if args.voltage:
         voltage = read_voltage(args.voltage, problem.actuator.u_min_V, problem.actuator.u_max_V)
-    result = run_simulation(problem, voltage=voltage, seed=args.seed)
+    controller = None
+    if args.controller:
+        if voltage is not None:
+            raise StudioError("--controller and --voltage exclude each other: a voltage file is "
+                              "an open-loop input")
+        controller = _controller_from_args(problem, args)
+    elif args.params or args.filter_order is not None:
+        raise StudioError("--params and --filter-order need --controller NAME")
+    scenarios = problem.scenarios() if args.scenarios else None
+    result = run_simulation(problem, controller, voltage=voltage, seed=args.seed,
+                            scenarios=scenarios)
     summary = simulation_summary(result, problem, with_reference=voltage is None)
     summary["voltage_file"] = voltage.path if voltage else None
     if out is not None:
-        write_trajectory(out, result, force=True)  # existence was checked against --force
+        if controller is not None:
+            write_closed_loop(out, result)
+        else:
+            write_trajectory(out, result, force=True)  # existence was checked against --force
         summary["out"] = str(out)
     if args.json:
         emit_json(summary)
         return 0
-    src = f"voltage {voltage.path}" if voltage else f"{result.controller} open loop"
+    src = (f"voltage {voltage.path}" if voltage else f"{result.controller} closed loop"
+           if controller is not None else f"{result.controller} open loop")
     print(f"simulate {problem.name}: {src}, {summary['n_samples']} samples at "
           f"{summary['Ts_s']:.3g} s")
     print(f"  u in [{summary['u_min_V']:.3f}, {summary['u_max_V']:.3f}] V, x in "
