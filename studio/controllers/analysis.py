@@ -389,8 +389,9 @@ def loop_analysis(controller: Controller, plant=None, *, f_Hz=None, n_freq: int 
     Tryf = _freqresp(control.series(Cr, P), f) * Sf
     m = margins(L, f)
     cl = closed_loop_ss(controller, lin, state=state, r=r, y=y, p=p)
-    poles = np.linalg.eigvals(np.asarray(cl.A)) if cl.A.size else np.zeros(0)
-    stable = bool(np.all(np.abs(_loop_modes(P, Cy)) < 1.0 - STABILITY_TOL))
+    # the feedback loop's poles (reference-only feedforward states excluded, see _loop_modes)
+    poles = _loop_modes(P, Cy)
+    stable = bool(np.all(np.abs(poles) < 1.0 - STABILITY_TOL))
     Smag = np.abs(Sf)
     above = np.nonzero(Smag >= 1.0 / math.sqrt(2.0))[0]
     f_bw = float(f[above[0]]) if len(above) and above[0] > 0 else math.nan

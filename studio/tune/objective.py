@@ -25,6 +25,9 @@ from studio.errors import DesignError
 from studio.jit import jit_function
 
 
+ZERO_FLOOR = 1e-9
+
+
 @dataclass(frozen=True)
 class Scaling:
     """Map between the optimiser's variables and controller parameters.
@@ -37,6 +40,9 @@ class Scaling:
     lower: np.ndarray
     upper: np.ndarray
     log: np.ndarray
+    #: parameters whose true lower bound is 0: at the floor of their log range they are exactly 0
+    #: (an integral gain at the floor is switched off, not left as a pole a hair inside z = 1)
+    zero_at_floor: np.ndarray | None = None
 
     @classmethod
     def from_bounds(cls, bounds: dict) -> "Scaling":
@@ -46,8 +52,14 @@ class Scaling:
         if np.any(lo >= hi):
             bad = [n for n, a, b in zip(names, lo, hi) if a >= b]
             raise DesignError(f"tunable bounds reversed for {bad}")
+        # a gain bounded below by 0 with a range over decades (an integral gain in [0, 1e10])
+        # is still optimised in log10: a linear step over such a range jumps to the top at once.
+        # Its lower bound becomes ZERO_FLOOR of the upper one (an integral gain of 1e-9 of the
+        # largest allowed acts like none over any realistic horizon).
+        zero_low = (lo == 0) & (hi > 0)
+        lo = np.where(zero_low, hi * ZERO_FLOOR, lo)
         log = lo > 0
-        return cls(names, lo, hi, log)
+        return cls(names, lo, hi, log, zero_low)
 
     @property
     def z_lower(self) -> np.ndarray:
@@ -57,9 +69,13 @@ class Scaling:
     def z_upper(self) -> np.ndarray:
         return np.where(self.log, np.log10(np.where(self.log, self.upper, 1.0)), self.upper)
 
+    def _floor(self):
+        return np.zeros(len(self.names), bool) if self.zero_at_floor is None else self.zero_at_floor
+
     def to_params(self, z) -> dict:
         z = np.asarray(z, float)
         v = np.where(self.log, 10.0 ** z, z)
+        v = np.where(self._floor() & (z <= self.z_lower + 1e-9), 0.0, v)
         return {n: float(x) for n, x in zip(self.names, v)}
 
     def to_z(self, params: dict) -> np.ndarray:
@@ -69,7 +85,10 @@ class Scaling:
 
     def symbolic(self, z: ca.MX):
         """Parameter values as CasADi expressions of ``z``."""
-        return [10 ** z[i] if self.log[i] else z[i] for i in range(len(self.names))]
+        floor = self._floor()
+        zl = self.z_lower
+        return [ca.if_else(z[i] <= zl[i] + 1e-9, 0.0, 10 ** z[i]) if floor[i]
+                else (10 ** z[i] if self.log[i] else z[i]) for i in range(len(self.names))]
 
 
 class TuningObjective:
@@ -174,7 +193,9 @@ class TuningObjective:
         scale = np.empty(len(z))
         for i, name in enumerate(self.scaling.names):
             pvec[self.controller.param_names.index(name)] = vals[name]
-            scale[i] = vals[name] * np.log(10.0) if self.scaling.log[i] else 1.0
+            # at a zero floor the value is 0 but the derivative is the one just above it, so a
+            # gradient step can leave the floor
+            scale[i] = 10.0 ** z[i] * np.log(10.0) if self.scaling.log[i] else 1.0
         return pvec, np.diag(scale)
 
     def value_and_jacobian(self, z):

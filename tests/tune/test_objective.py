@@ -59,3 +59,12 @@ def test_batch_equals_single_evaluations(small_problem, pi_controller):
     B = obj.batch(Z)
     for k in range(2):
         np.testing.assert_allclose(B[k], obj.value(Z[k]), rtol=1e-12)
+
+
+def test_zero_lower_bound_is_optimised_in_log_scale():
+    """An integral gain in [0, 1e10] must not be stepped linearly (one step would reach 1e9)."""
+    sc = Scaling.from_bounds({"ki": (0.0, 1e10)})
+    assert sc.log[0] and sc.z_lower[0] == pytest.approx(1.0) and sc.z_upper[0] == pytest.approx(10)
+    # the floor stands for 0 exactly; just above it the gain is positive
+    assert sc.to_params(sc.to_z({"ki": 0.0}))["ki"] == 0.0
+    assert sc.to_params(sc.z_lower + 0.01)["ki"] == pytest.approx(10 ** 1.01)
