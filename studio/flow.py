@@ -600,9 +600,9 @@ def stage_tune(problem, name: str, options: FlowOptions, ctx: StageContext) -> d
     ctx.report(0, None, f"tune {name}: optimising")
     # A loop without feedback has |L| = 0 and the margin search takes log(0): expected, not news.
     with np.errstate(divide="ignore", invalid="ignore"):
-        from studio.tune.compare import DESIGNS
+        from studio.tune.compare import design_for
 
-        design = dict(DESIGNS.get(name, {}))
+        design = design_for(problem, name)
         if options.filter_order is not None and name in IMC_FAMILY:
             design = {"filter_order": options.filter_order}
         res = tune(problem, name, objective=options.tune_objective,

@@ -25,6 +25,16 @@ DESIGNS = {
 }
 
 
+def design_for(problem, name: str) -> dict:
+    """The structural choice for ``name`` on ``problem``: :data:`DESIGNS`, except that the
+    slow-pole filter (which cancels a real slow pole) falls back to the low-pass filter of order
+    2 for a stage with complex (lightly damped) poles."""
+    design = dict(DESIGNS.get(name, {}))
+    if design.get("filter_type") == "slow-pole" and problem.linear.damping_ratio < 1.0:
+        design = {"filter_order": 2}
+    return design
+
+
 @dataclass
 class Comparison:
     """Tuned results per controller and the amplitude used for percentages."""
@@ -74,7 +84,7 @@ def compare(problem, controllers=None, params_dir=None, optimizer="gradient", ob
     for i, name in enumerate(names):
         if progress:
             progress(name, i, len(names))
-        design = dict(DESIGNS.get(name, {}))
+        design = design_for(problem, name)
         if filter_order is not None and name in DESIGNS:
             design = {"filter_order": filter_order}
         path = Path(params_dir) / f"{name}.json" if params_dir else None
