@@ -26,6 +26,10 @@ from studio.jit import jit_function
 
 
 ZERO_FLOOR = 1e-9
+#: band above the floor (in log10 units) that still means zero: a gradient step that nudges an
+#: integral gain a hair off the floor (a gain of 1e-9 of its range) would leave a closed-loop
+#: pole within 1e-12 of z = 1, an integrator that does nothing yet fails every stability test
+FLOOR_BAND = 0.01
 
 
 @dataclass(frozen=True)
@@ -75,7 +79,7 @@ class Scaling:
     def to_params(self, z) -> dict:
         z = np.asarray(z, float)
         v = np.where(self.log, 10.0 ** z, z)
-        v = np.where(self._floor() & (z <= self.z_lower + 1e-9), 0.0, v)
+        v = np.where(self._floor() & (z <= self.z_lower + FLOOR_BAND), 0.0, v)
         return {n: float(x) for n, x in zip(self.names, v)}
 
     def to_z(self, params: dict) -> np.ndarray:
@@ -87,7 +91,7 @@ class Scaling:
         """Parameter values as CasADi expressions of ``z``."""
         floor = self._floor()
         zl = self.z_lower
-        return [ca.if_else(z[i] <= zl[i] + 1e-9, 0.0, 10 ** z[i]) if floor[i]
+        return [ca.if_else(z[i] <= zl[i] + FLOOR_BAND, 0.0, 10 ** z[i]) if floor[i]
                 else (10 ** z[i] if self.log[i] else z[i]) for i in range(len(self.names))]
 
 
