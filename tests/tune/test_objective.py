@@ -67,4 +67,5 @@ def test_zero_lower_bound_is_optimised_in_log_scale():
     assert sc.log[0] and sc.z_lower[0] == pytest.approx(1.0) and sc.z_upper[0] == pytest.approx(10)
     # the floor stands for 0 exactly; just above it the gain is positive
     assert sc.to_params(sc.to_z({"ki": 0.0}))["ki"] == 0.0
-    assert sc.to_params(sc.z_lower + 0.01)["ki"] == pytest.approx(10 ** 1.01)
+    assert sc.to_params(sc.z_lower + 0.005)["ki"] == 0.0
+    assert sc.to_params(sc.z_lower + 0.05)["ki"] == pytest.approx(10 ** 1.05)
