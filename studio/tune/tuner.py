@@ -151,13 +151,26 @@ def _enforce_margins(problem, factory, scaling, z0, z, steps: int = 12):
     return z0 + lo * (z - z0), f"margin constraints active: backed off to {lo:.3f} of the step"
 
 
+#: objective (m) given to the optimiser for a design whose simulation diverges
+DIVERGED_RMS_M = 1e-3
+
+
 def _gradient(obj: TuningObjective, z0: np.ndarray, objective: str, max_iter: int, history):
     zl, zu = obj.scaling.z_lower, obj.scaling.z_upper
     scale = 1e9  # optimise in nm: SLSQP's tolerances are absolute
+    best = {"z": None, "f": np.inf}
 
     def fj(z):
         J, dJ = obj.value_and_jacobian(z)
-        history.append((obj.evaluations, aggregate(J, objective)))
+        if not (np.all(np.isfinite(J)) and np.all(np.isfinite(dJ))):
+            # an unstable trial design: a large finite cost pushes the optimiser back, where an
+            # inf or NaN would end SLSQP with garbage
+            J = np.where(np.isfinite(J), J, DIVERGED_RMS_M)
+            dJ = np.zeros_like(dJ)
+        f = aggregate(J, objective)
+        history.append((obj.evaluations, f))
+        if f < best["f"]:
+            best.update(z=np.array(z, float), f=f)
         return J * scale, dJ * scale
 
     cache = {}
@@ -173,18 +186,38 @@ def _gradient(obj: TuningObjective, z0: np.ndarray, objective: str, max_iter: in
         res = optimize.minimize(lambda z: float(np.mean(cached(z)[0])), z0,
                                 jac=lambda z: np.mean(cached(z)[1], axis=0), method="L-BFGS-B",
                                 bounds=list(zip(zl, zu)), options={"maxiter": max_iter})
-        return res.x, bool(res.success), str(res.message)
-    J0 = cached(z0)[0]
-    x0 = np.concatenate([z0, [float(np.max(J0))]])
-    nz = len(z0)
-    cons = {"type": "ineq",
-            "fun": lambda v: v[nz] - cached(v[:nz])[0],
-            "jac": lambda v: np.hstack([-cached(v[:nz])[1], np.ones((len(J0), 1))])}
-    res = optimize.minimize(lambda v: v[nz], x0, jac=lambda v: np.r_[np.zeros(nz), 1.0],
-                            method="SLSQP", constraints=[cons],
-                            bounds=list(zip(zl, zu)) + [(0, None)],
-                            options={"maxiter": max_iter, "ftol": 1e-4})
-    return res.x[:nz], bool(res.success), str(res.message)
+        z_end, ok, msg = res.x, bool(res.success), str(res.message)
+    else:
+        J0 = cached(z0)[0]
+        x0 = np.concatenate([z0, [float(np.max(J0))]])
+        nz = len(z0)
+        cons = {"type": "ineq",
+                "fun": lambda v: v[nz] - cached(v[:nz])[0],
+                "jac": lambda v: np.hstack([-cached(v[:nz])[1], np.ones((len(J0), 1))])}
+        res = optimize.minimize(lambda v: v[nz], x0, jac=lambda v: np.r_[np.zeros(nz), 1.0],
+                                method="SLSQP", constraints=[cons],
+                                bounds=list(zip(zl, zu)) + [(0, None)],
+                                options={"maxiter": max_iter, "ftol": 1e-4})
+        z_end, ok, msg = res.x[:nz], bool(res.success), str(res.message)
+    f_end = aggregate(cached(z_end)[0] / scale, objective)
+    if best["z"] is not None and best["f"] < f_end:
+        # SLSQP may end on a worse (or diverged) point than one it visited: keep the best seen
+        return best["z"], ok, f"{msg}; best design seen kept"
+    return z_end, ok, msg
+
+
+def _warm_start(obj: TuningObjective, z0, objective: str, seed, history, progress):
+    """A finite starting design: the default if its loop converges, else the best of a short
+    particle-swarm search over the bounds (an unstable default gives no usable gradient)."""
+    J0 = obj.value(z0)
+    if np.all(np.isfinite(J0)):
+        return z0, ""
+    z, _, _ = _pso(obj, z0, objective, 8, seed, history, progress)
+    if not np.all(np.isfinite(obj.value(z))):
+        raise DesignError(f"tuning {obj.controller.name}: no stable design found near the "
+                          "default or in a short global search; narrow the controller's bounds "
+                          "or check the problem's plant and I/O chain")
+    return z, "the default design diverges on this problem: started from a swarm search; "
 
 
 def _pso(obj: TuningObjective, z0, objective: str, max_iter: int, seed, history, progress):
@@ -284,8 +317,11 @@ def tune_factory(problem, factory, name: str, options: dict, *, objective: str =
                               horizon_s=horizon_s or default_horizon_s(problem), jit=jit, seed=seed)
         z0 = scaling.to_z(controller.params)
         try:
+            start_note = ""
             if optimizer == "gradient":
+                z0, start_note = _warm_start(obj, z0, objective, seed, history, progress)
                 z, converged, message = _gradient(obj, z0, objective, max_iter or 40, history)
+                message = start_note + message
             else:
                 z, converged, message = _pso(obj, z0, objective, max_iter or 60, seed, history,
                                              progress)
