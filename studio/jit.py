@@ -25,6 +25,13 @@ def _scratch_dir() -> str:
     return _DIR
 
 
+def jit_options(name: str) -> dict:
+    """CasADi options that compile a function with the system C compiler (``-O2``), its scratch
+    files in this process's temporary directory."""
+    return {"jit": True, "compiler": "shell", "jit_name": f"jit_{name}", "jit_temp_suffix": True,
+            "jit_options": {"flags": ["-O2"], "verbose": False, "directory": _scratch_dir() + "/"}}
+
+
 def jit_function(name: str, inputs, outputs, jit: bool = True) -> ca.Function:
     """``casadi.Function(name, inputs, outputs)``, compiled with the system C compiler if ``jit``.
 
@@ -32,11 +39,7 @@ def jit_function(name: str, inputs, outputs, jit: bool = True) -> ca.Function:
     """
     if jit:
         try:
-            return ca.Function(name, inputs, outputs, {
-                "jit": True, "compiler": "shell", "jit_name": f"jit_{name}",
-                "jit_temp_suffix": True,
-                "jit_options": {"flags": ["-O2"], "verbose": False,
-                                "directory": _scratch_dir() + "/"}})
+            return ca.Function(name, inputs, outputs, jit_options(name))
         except RuntimeError:
             pass
     return ca.Function(name, inputs, outputs)

@@ -515,9 +515,9 @@ class BoucWenSimulator:
         fun = None
         if self.jit:
             try:
-                fun = ca.Function(name, ins, [acc(*ins)],
-                                  {"jit": True, "compiler": "shell",
-                                   "jit_options": {"flags": ["-O2"], "verbose": False}})
+                from studio.jit import jit_options
+
+                fun = ca.Function(name, ins, [acc(*ins)], jit_options(name))
                 fun(*[np.zeros(a.shape) for a in ins])
                 self.compiled = True
             except Exception as exc:  # no compiler, or it failed: the VM gives the same numbers
