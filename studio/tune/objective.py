@@ -220,8 +220,10 @@ class TuningObjective:
         x = out[0]
         Sx = out[1:].transpose(1, 2, 0)  # (S, n, npc)
         e = r[None, :] - x
-        J = np.sqrt(np.mean(e ** 2, axis=1))
-        dJ_dp = -np.einsum("sn,snp->sp", e, Sx) / n / np.maximum(J[:, None], 1e-300)
+        # a diverging trial design overflows here; the tuner turns non-finite costs into a penalty
+        with np.errstate(over="ignore", invalid="ignore"):
+            J = np.sqrt(np.mean(e ** 2, axis=1))
+            dJ_dp = -np.einsum("sn,snp->sp", e, Sx) / n / np.maximum(J[:, None], 1e-300)
         return J, dJ_dp @ dpc
 
     def value(self, z) -> np.ndarray:
