@@ -16,6 +16,7 @@ import sys
 
 from studio import __version__
 from studio.errors import StudioError
+from studio.jsonsafe import json_safe as _finite
 
 #: order in which commands are listed in ``studio --help`` (the design flow); others follow
 ORDER = ["run", "simulate", "datagen", "identify", "tune", "compare", "codegen", "bench"]
@@ -43,27 +44,6 @@ def build_parser() -> argparse.ArgumentParser:
 def emit_json(obj) -> None:
     """Print one JSON object on stdout (NaN/inf written as null)."""
     print(json.dumps(_finite(obj), indent=None, sort_keys=False))
-
-
-def _finite(obj):
-    import math
-
-    import numpy as np
-
-    if isinstance(obj, dict):
-        return {str(k): _finite(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _finite(obj.tolist())
-    if isinstance(obj, (np.floating, float)):
-        v = float(obj)
-        return v if math.isfinite(v) else None
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    return obj
 
 
 def main(argv: list[str] | None = None) -> int:

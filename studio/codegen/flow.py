@@ -55,6 +55,7 @@ import numpy as np
 from studio.codegen.errors import CodegenError
 from studio.controllers.base import Controller
 from studio.errors import StudioError
+from studio.jsonsafe import json_safe as _json_safe
 
 #: Relative closed-loop RMS agreement required between the C and the Python loop.
 RMS_REL_TOL = 0.01
@@ -939,23 +940,6 @@ def codegen(problem, controller_name: str, params=None, options: dict | None = N
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return res
-
-
-def _json_safe(obj):
-    """``obj`` with numpy values as Python ones and NaN/inf as None (strict JSON)."""
-    if isinstance(obj, dict):
-        return {str(k): _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_safe(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _json_safe(obj.tolist())
-    if isinstance(obj, (bool, np.bool_)):
-        return bool(obj)
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        return float(obj) if np.isfinite(obj) else None
-    return obj
 
 
 def _verify(res: CodegenResult, problem, controller, tmp: Path, sil_horizon_s, check_horizon_s,

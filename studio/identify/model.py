@@ -60,6 +60,7 @@ import numpy as np
 from studio.errors import DataError, StudioError
 from studio.models.hysteresis import make_hysteresis
 from studio.models.plant import PLANT_PARAM_NAMES, LinearParams, Plant
+from studio.jsonsafe import json_safe as _plain
 
 __all__ = [
     "SHORT_NAMES",
@@ -362,23 +363,6 @@ def _f(v):
         return None
     v = float(v)
     return v if math.isfinite(v) else None
-
-
-def _plain(obj):
-    """JSON-safe copy: numpy scalars and arrays to Python, non-finite floats to None."""
-    if isinstance(obj, dict):
-        return {str(k): _plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _plain(obj.tolist())
-    if isinstance(obj, (bool, np.bool_)):
-        return bool(obj)
-    if isinstance(obj, (int, np.integer)):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        return _f(obj)
-    return obj
 
 
 @dataclass
