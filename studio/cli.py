@@ -22,8 +22,16 @@ from studio.outputs import json_safe
 ORDER = ["run", "simulate", "datagen", "identify", "tune", "compare", "codegen", "bench"]
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors: ``studio tune: error: argument --seed: ...`` and exit 2
+    (the standard parser prints its usage block first; ``--help`` still shows it)."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message}; see '{self.prog} --help'\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="studio",
         description="piezo-studio: identify, tune, compare and export hysteresis compensators "
                     "for piezoelectric nanopositioners.",

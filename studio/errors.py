@@ -5,6 +5,11 @@ The CLI catches :class:`StudioError` and prints ``str(err)`` (no traceback) with
 
 from __future__ import annotations
 
+import re
+
+#: ``np.float64(0.1995)`` -> ``0.1995``: a message shows values, not numpy's type wrappers
+_NUMPY_REPR = re.compile(r"\bnp\.(?:float|int|uint|bool|complex|str)_?\d*\((.*?)\)")
+
 
 class StudioError(Exception):
     """A user mistake or an infeasible request, reported as a single line.
@@ -20,6 +25,7 @@ class StudioError(Exception):
     exit_code = 2
 
     def __init__(self, message: str, where: str | None = None):
+        message = _NUMPY_REPR.sub(r"\1", str(message))
         self.message = message
         self.where = where
         super().__init__(f"{where}: {message}" if where else message)

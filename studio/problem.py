@@ -250,6 +250,8 @@ def _err(path, key, msg):
 
 def _take(section: dict, cls, path: str, prefix: str, free: set[str] = frozenset()):
     """Build dataclass ``cls`` from ``section``: unknown keys and wrong types are errors."""
+    if not isinstance(section, dict):
+        raise _err(path, prefix, f"[{prefix}] must be a table")
     fields = {f.name: f for f in dataclasses.fields(cls)}
     kwargs = {}
     for key, val in section.items():
@@ -323,6 +325,10 @@ def parse_problem(data: dict, path: str = "<problem>", sha256: str = "") -> Prob
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise _err(path, "seed", f"expected a non-negative integer, got {seed!r}")
 
+    description = data.get("description", "")
+    if not isinstance(description, str):
+        raise _err(path, "description", f"expected a string, got {description!r}")
+
     design = parse_stage(data["plant"], data.get("hysteresis"), data.get("creep"), path)
     lin, model, hparams = design.linear, design.hysteresis_model, design.hysteresis_params
     truth = parse_truth(data["truth"], design, path) if "truth" in data else None
@@ -395,12 +401,16 @@ def parse_problem(data: dict, path: str = "<problem>", sha256: str = "") -> Prob
             raise _err(path, "identification.fit",
                        f"unknown parameter {p!r}; choose from {list(PLANT_KEYS) + design_names}")
 
-    return Problem(name=name, path=path, sha256=sha256, seed=seed,
-                   description=str(data.get("description", "")), linear=lin,
-                   hysteresis_model=model, hysteresis_params=hparams, reference=reference, Ts_s=Ts,
-                   actuator=actuator, sensor=sensor, variation=variation, simulation=simulation,
-                   identification=ident, flow=_flow_section(data, path),
-                   creep_params=design.creep_params, truth=truth)
+    problem = Problem(name=name, path=path, sha256=sha256, seed=seed,
+                      description=description, linear=lin, hysteresis_model=model,
+                      hysteresis_params=hparams, reference=reference, Ts_s=Ts,
+                      actuator=actuator, sensor=sensor, variation=variation, simulation=simulation,
+                      identification=ident, flow=_flow_section(data, path),
+                      creep_params=design.creep_params, truth=truth)
+    from studio.problem_checks import check_problem
+
+    check_problem(problem)
+    return problem
 
 
 def _variation(section, path, names: list[str]) -> VariationSpec:

@@ -20,6 +20,7 @@ import math
 import numpy as np
 
 from studio.errors import StudioError
+from studio.limits import MAX_TONES, is_number
 
 __all__ = [
     "time_grid",
@@ -41,10 +42,10 @@ __all__ = [
 
 
 def _finite(signal: str, name: str, value) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise StudioError(f"signal '{signal}': {name} must be a number, got {value!r}") from None
+    # exact types: ``true`` and ``"30e-6"`` are not numbers (float() would take both)
+    if not is_number(value):
+        raise StudioError(f"signal '{signal}': {name} must be a number, got {value!r}")
+    v = float(value)
     if not math.isfinite(v):
         raise StudioError(f"signal '{signal}': {name} must be finite, got {v!r}")
     return v
@@ -306,6 +307,9 @@ def multisine(t_s, amplitude_rms: float, f_min_Hz: float, f_max_Hz: float, n_ton
             f"signal 'multisine': f_max_Hz ({f_max!r}) must be >= f_min_Hz ({f_min!r})")
     if isinstance(n_tones, bool) or not isinstance(n_tones, (int, np.integer)) or n_tones < 1:
         raise StudioError(f"signal 'multisine': n_tones must be an integer >= 1, got {n_tones!r}")
+    if n_tones > MAX_TONES:
+        raise StudioError(f"signal 'multisine': n_tones must be <= {MAX_TONES} (the studio's "
+                          f"limit MAX_TONES), got {n_tones!r}")
     if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer))):
         raise StudioError(f"signal 'multisine': seed must be an integer or None, got {seed!r}")
     n = int(n_tones)
@@ -313,7 +317,12 @@ def multisine(t_s, amplitude_rms: float, f_min_Hz: float, f_max_Hz: float, n_ton
     phases = np.random.default_rng(seed).uniform(0.0, 2.0 * np.pi, size=n)
     amp = rms_value * math.sqrt(2.0 / n)
     tt = t.reshape(-1, 1)
-    out = amp * np.sin(2.0 * np.pi * freqs * tt + phases).sum(axis=1)
+    # rows in blocks of at most ~4e6 sines (32 MB); each row's sum is the same reduction as
+    # one whole-array sum, so the values do not depend on the block size
+    rows = max(1, 4_000_000 // n)
+    out = np.concatenate([amp * np.sin(2.0 * np.pi * freqs * tt[i:i + rows] + phases).sum(axis=1)
+                          for i in range(0, max(tt.shape[0], 1), rows)]) if tt.size else \
+        np.zeros(0)
     return out.reshape(t.shape)
 
 

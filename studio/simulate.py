@@ -170,6 +170,33 @@ class SimResult:
         """Tracking error ``r - x`` (true position), m."""
         return self.r_m - self.x_m
 
+    def require_finite(self, what: str) -> None:
+        """Refuse a diverged run: the position or voltage of some scenario is NaN or infinite.
+
+        Parameters
+        ----------
+        what : str
+            What was simulated, for the message (the controller and where its parameters came
+            from, e.g. ``"ff-pid (params.json)"``).
+
+        Raises
+        ------
+        SolverError
+            One line: which scenario diverged, from which time on, and what to do.
+        """
+        from studio.errors import SolverError
+
+        for i in range(self.x_m.shape[0]):
+            bad = ~(np.isfinite(self.x_m[i]) & np.isfinite(self.u_V[i]))
+            if bad.any():
+                k = int(np.flatnonzero(bad)[0])
+                scen = self.scenarios[i] if i < len(self.scenarios) else {}
+                label = f"scenario {i} ({scen})" if scen else "the nominal scenario"
+                raise SolverError(
+                    f"{what} diverged in {label}: the position is not finite from t = "
+                    f"{float(self.t_s[k]):.6g} s on; the loop is unstable on this stage, retune "
+                    "the controller or check its parameters")
+
     def scenario(self, i: int) -> "SimResult":
         return SimResult(self.t_s, self.r_m, self.x_m[i:i + 1], self.y_m[i:i + 1], self.u_V[i:i + 1],
                          self.u_cmd_V[i:i + 1], self.states[i:i + 1], [self.scenarios[i]],
@@ -418,6 +445,21 @@ def noise_sequences(n: int, io: IOChain, seed: int) -> tuple[np.ndarray, np.ndar
     return noise, dither
 
 
+def _check_substeps(plant, Ts_s: float, substeps: int, integrator: str) -> None:
+    """Refuse a step the integrator would need an unbounded number of sub-steps for (a voltage
+    file sampled every few seconds, say): at most :data:`studio.limits.MAX_SUBSTEPS` per step
+    for the run and 16 times that for its converged reference."""
+    from studio.errors import StudioError
+    from studio.limits import MAX_SUBSTEPS
+
+    n_ref = 16 * substeps if integrator == "exp" else plant.reference_substeps(Ts_s)
+    if substeps > MAX_SUBSTEPS or n_ref > 16 * MAX_SUBSTEPS:
+        need = max(substeps, n_ref / 16)
+        raise StudioError(f"a step of {Ts_s:g} s needs {need:.3g} integrator sub-steps on this "
+                          f"stage, above the studio's limit MAX_SUBSTEPS = {MAX_SUBSTEPS}; use a "
+                          f"step of at most {Ts_s * MAX_SUBSTEPS / need:.3g} s")
+
+
 def simulate(problem, controller: Controller | None = None, *, scenarios: list[dict] | None = None,
              io: IOChain | None = None, quantize: str = "exact", seed: int | None = None,
              r_ctrl: np.ndarray | None = None, t_s: np.ndarray | None = None,
@@ -472,6 +514,7 @@ def simulate(problem, controller: Controller | None = None, *, scenarios: list[d
     sim = problem.simulation
     integrator = sim.integrator
     substeps = sim.substeps or plant.substeps_for(problem.Ts_s, integrator)
+    _check_substeps(plant, problem.Ts_s, substeps, integrator)
     refine = converge and not sim.substeps
     while True:
         loop = ClosedLoop(plant, controller, io, problem.Ts_s, substeps=substeps,

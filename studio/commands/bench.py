@@ -11,7 +11,10 @@ import inspect
 import json
 from pathlib import Path
 
-from studio.commands._common import add_force, add_json, add_problem, load
+from studio.commands._common import (
+    add_force, add_json, add_problem, count_type, duration_type, iterations_type, load,
+    seed_type)
+from studio.limits import MAX_SAMPLES, MAX_SCENARIOS, MAX_WORKERS
 from studio.outputs import write_text
 from studio.errors import StudioError
 
@@ -36,16 +39,19 @@ def _add_delegate(sub, name, help_text):
                    help="problem file (default: the benchmark's own)")
     p.add_argument("--out", default=None, metavar="FILE",
                    help=f"JSON result (default {DEFAULT_DIR / (name + '.json')})")
-    p.add_argument("--seed", type=int, default=None, help="seed")
-    p.add_argument("--max-iter", type=int, default=None, metavar="N", help="iterations")
-    p.add_argument("--duration", type=float, default=None, metavar="S", help="record length, s")
+    p.add_argument("--seed", type=seed_type(), default=None, help="seed")
+    p.add_argument("--max-iter", type=iterations_type(),
+                   default=None, metavar="N", help="iterations")
+    p.add_argument("--duration", type=duration_type(),
+                   default=None, metavar="S", help="record length, s")
     p.add_argument("--data", default=None, metavar="FILE",
                    help="benchmark data file (identify: the measured record of the model "
                         "table, or none)")
     p.add_argument("--precision", choices=["float", "double"], default=None,
                    help="arithmetic of exported C")
     p.add_argument("--controllers", default=None, help="comma-separated subset")
-    p.add_argument("--steps", type=int, default=None, metavar="N", help="simulated steps")
+    p.add_argument("--steps", type=count_type(MAX_SAMPLES, "MAX_SAMPLES"),
+                   default=None, metavar="N", help="simulated steps")
     p.add_argument("--no-study", action="store_true", help="skip optional studies")
     p.add_argument("--verbose", "-v", action="store_true", help="print progress")
     add_force(p)
@@ -63,17 +69,19 @@ def add_parser(subparsers):
                                    "scenario and a batch) against python-control's "
                                    "input_output_response on the same plant and voltage.")
     add_problem(s)
-    s.add_argument("--scenarios", type=int, default=64, metavar="N",
+    s.add_argument("--scenarios", type=count_type(MAX_SCENARIOS, "MAX_SCENARIOS"),
+                   default=64, metavar="N",
                    help="scenarios of the batch run (default 64)")
-    s.add_argument("--duration", type=float, default=None, metavar="S",
+    s.add_argument("--duration", type=duration_type(), default=None, metavar="S",
                    help="studio horizon, s (default: the problem's, 10 s for the thesis)")
-    s.add_argument("--pc-duration", type=float, default=1.0, metavar="S",
+    s.add_argument("--pc-duration", type=duration_type(), default=1.0, metavar="S",
                    help="python-control horizon with its default solver settings (default 1 s)")
-    s.add_argument("--pc-tight-duration", type=float, default=0.1, metavar="S",
+    s.add_argument("--pc-tight-duration", type=duration_type(), default=0.1, metavar="S",
                    help="python-control horizon with tight tolerances (default 0.1 s)")
-    s.add_argument("--threads", type=int, default=None, metavar="N",
+    s.add_argument("--threads", type=count_type(MAX_WORKERS, "MAX_WORKERS"),
+                   default=None, metavar="N",
                    help="threads of the batch run (default: CPUs)")
-    s.add_argument("--seed", type=int, default=None, help="seed (default: the problem's)")
+    s.add_argument("--seed", type=seed_type(), default=None, help="seed (default: the problem's)")
     s.add_argument("--no-jit", action="store_true", help="interpreted loop only")
     s.add_argument("--no-vm", action="store_true", help="do not time the interpreted loop")
     s.add_argument("--out", default=str(DEFAULT_DIR / "sim.json"), metavar="FILE",

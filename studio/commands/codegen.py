@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import sys
 
-from studio.commands._common import add_force, add_json, add_problem, load
+from studio.commands._common import (
+    add_force, add_json, add_problem, duration_type, filter_order_type, load)
 
 from studio.controllers.registry import DESIGNABLE as CONTROLLER_NAMES
 
@@ -30,7 +31,7 @@ def add_parser(sub):
     p.add_argument("--params", default=None, metavar="FILE",
                    help="tuned parameters (JSON from 'studio tune --out'); default: the "
                         "controller's defaults for the problem")
-    p.add_argument("--filter-order", type=int, default=None, metavar="N",
+    p.add_argument("--filter-order", type=filter_order_type(), default=None, metavar="N",
                    help="IMC filter order (imc, imc2dof, mimc); default 2 or the parameters "
                         "file's")
     p.add_argument("--precision", choices=["float", "double"], default="float",
@@ -43,7 +44,7 @@ def add_parser(sub):
     p.add_argument("--verify", action="store_true",
                    help="compile, compare, sanitize, cross-compile, run in the loop, count "
                         "instructions")
-    p.add_argument("--sil-horizon-s", type=float, default=None, metavar="S",
+    p.add_argument("--sil-horizon-s", type=duration_type(), default=None, metavar="S",
                    help="simulated time of the software-in-the-loop runs in s (default the "
                         "whole benchmark)")
     add_force(p)

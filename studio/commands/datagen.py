@@ -13,9 +13,11 @@ from __future__ import annotations
 
 import math
 
-from studio.commands._common import add_force, add_json, add_problem, load
+from studio.commands._common import (
+    add_force, add_json, add_problem, duration_type, load, number_type, seed_type)
 from studio.errors import StudioError
 from studio.identify.synthetic import EXCITATIONS
+from studio.limits import MAX_SAMPLES
 from studio.outputs import check_out_file
 
 __all__ = ["add_parser", "run", "generate_record"]
@@ -82,6 +84,10 @@ def generate_record(problem, excitation: str | None = None, duration_s: float | 
                                        and duration_s >= 10 * problem.Ts_s):
         raise StudioError(f"must be at least ten control periods ({10 * problem.Ts_s:g} s), got "
                           f"{duration_s!r}", where="--duration")
+    if duration_s is not None and duration_s / problem.Ts_s + 1 > MAX_SAMPLES:
+        raise StudioError(f"{duration_s:g} s at the {problem.Ts_s:g} s control period is above "
+                          f"the studio's limit MAX_SAMPLES = {MAX_SAMPLES} samples",
+                          where="--duration")
     try:
         return synthetic_record(problem, duration_s, seed, signal=name, options=options)
     except StudioError as exc:
@@ -102,17 +108,19 @@ def add_parser(sub):
     add_problem(p)
     p.add_argument("--excitation", default=None, choices=list(EXCITATIONS), metavar="NAME",
                    help=f"one of {', '.join(EXCITATIONS)} (default the problem's)")
-    p.add_argument("--duration", type=float, default=None, metavar="S",
+    p.add_argument("--duration", type=duration_type(), default=None, metavar="S",
                    help="record length, s (default the problem's [identification] duration_s)")
     p.add_argument("--out", required=True, metavar="FILE", help="CSV file to write")
-    p.add_argument("--seed", type=int, default=None,
+    p.add_argument("--seed", type=seed_type(), default=None,
                    help="seed of the noise and the excitation (default: the problem's)")
-    p.add_argument("--offset-V", type=float, default=None, metavar="V",
+    p.add_argument("--offset-V", type=number_type(unit="V"), default=None, metavar="V",
                    help="centre of the voltage, V (default half the static voltage of the "
                         "reference's peak)")
-    p.add_argument("--amplitude-V", type=float, default=None, metavar="A",
+    p.add_argument("--amplitude-V", type=number_type(above=0.0, unit="V"),
+                   default=None, metavar="A",
                    help="amplitude of the excitation, V (see above)")
-    p.add_argument("--frequency-Hz", type=float, default=None, metavar="F",
+    p.add_argument("--frequency-Hz", type=number_type(above=0.0, unit="Hz"),
+                   default=None, metavar="F",
                    help="rate of the excitation, Hz (see above)")
     add_force(p)
     add_json(p)

@@ -18,7 +18,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from studio.commands._common import add_force, add_json, add_problem, load
+from studio.commands._common import (
+    add_force, add_json, add_problem, iterations_type, load, number_type, seed_type)
 from studio.outputs import write_text
 from studio.errors import DataError, StudioError
 
@@ -47,12 +48,12 @@ def add_parser(sub):
                         "(a1_per_m, mass_kg ...); default: the problem's [identification] fit")
     p.add_argument("--model", choices=["dahl2", "bouc-wen"], default=None,
                    help="hysteresis model (default: the problem's)")
-    p.add_argument("--seed", type=int, default=None,
+    p.add_argument("--seed", type=seed_type(), default=None,
                    help="PSO seed (default: the problem's seed)")
-    p.add_argument("--max-iter", type=int, default=None, metavar="N",
+    p.add_argument("--max-iter", type=iterations_type(), default=None, metavar="N",
                    help="iterations: least-squares evaluations (default 200) and PSO iterations "
                         "(default 2000)")
-    p.add_argument("--skip", type=float, default=0.0, metavar="S",
+    p.add_argument("--skip", type=number_type(at_least=0.0, unit="s"), default=0.0, metavar="S",
                    help="ignore the first S seconds of each record in the cost")
     p.add_argument("--estimate-initial-state", action="store_true",
                    help="fit the sensor offset and initial hysteresis state (default: the "
@@ -98,11 +99,11 @@ def identify(problem, train, validation=None, *, method: str = "lsq", fit=None, 
     if method in ("lsq", "both"):
         out.append(LeastSquares(model=model, skip_s=skip_s,
                                 estimate_initial_state=estimate_initial_state,
-                                max_iter=max_iter or 200)
+                                max_iter=200 if max_iter is None else max_iter)
                    .fit(problem, train, fit=fit_names, validation=validation))
     if method in ("pso", "both"):
         out.append(SwarmFit(model=model, seed=problem.seed if seed is None else seed,
-                            max_iter=max_iter or 2000, skip_s=skip_s,
+                            max_iter=2000 if max_iter is None else max_iter, skip_s=skip_s,
                             estimate_initial_state=estimate_initial_state, progress=progress)
                    .fit(problem, train, fit=fit_names, validation=validation))
     return out

@@ -4,7 +4,7 @@
 
 from __future__ import annotations
 
-from studio.commands._common import DEFAULT_PROBLEM
+from studio.commands._common import DEFAULT_PROBLEM, filter_order_type, iterations_type
 
 
 def add_parser(sub):
@@ -34,11 +34,11 @@ def add_parser(sub):
     p.add_argument("--no-cache", action="store_true", help="run every stage, store nothing")
     p.add_argument("--controllers", default=None,
                    help="comma-separated subset (default ff,ff-pid,imc,imc2dof,mimc,fuzzy)")
-    p.add_argument("--filter-order", type=int, default=None, metavar="N",
+    p.add_argument("--filter-order", type=filter_order_type(), default=None, metavar="N",
                    help="IMC-family filter order (default: the comparison designs, or the problem's)")
-    p.add_argument("--tune-max-iter", type=int, default=None, metavar="N",
+    p.add_argument("--tune-max-iter", type=iterations_type(), default=None, metavar="N",
                    help="tuning iterations per controller (default: the problem's or the tuner's)")
-    p.add_argument("--pso-max-iter", type=int, default=None, metavar="N",
+    p.add_argument("--pso-max-iter", type=iterations_type(), default=None, metavar="N",
                    help="identification PSO iterations (default: the problem's or 2000)")
     p.add_argument("--precision", choices=["float", "double"], default=None,
                    help="arithmetic of the exported C (default float)")

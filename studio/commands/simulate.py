@@ -22,7 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from studio.commands._common import add_force, add_json, add_problem, load
+from studio.commands._common import (
+    add_force, add_json, add_problem, filter_order_type, load, seed_type)
 from studio.outputs import check_out_file
 from studio.errors import DataError, StudioError
 
@@ -88,6 +89,12 @@ def read_voltage(path, u_min_V: float | None = None, u_max_V: float | None = Non
     where = str(p)
     if not p.is_file():
         raise DataError("voltage file not found; pass a CSV with header t_s,u_V", where=where)
+    from studio.limits import MAX_RECORD_BYTES, MAX_RECORD_ROWS
+
+    if p.stat().st_size > MAX_RECORD_BYTES:
+        raise DataError(f"larger than the studio's limit MAX_RECORD_BYTES = "
+                        f"{MAX_RECORD_BYTES / 2 ** 20:.0f} MB; use a shorter voltage sequence",
+                        where=where)
     try:
         with open(p, newline="", encoding="utf-8-sig") as fh:
             rows = list(csv.reader(fh))
@@ -96,6 +103,9 @@ def read_voltage(path, u_min_V: float | None = None, u_max_V: float | None = Non
                         where=where) from None
     if not rows:
         raise DataError("empty file; expected a header line t_s,u_V and data rows", where=where)
+    if len(rows) - 1 > MAX_RECORD_ROWS:
+        raise DataError(f"{len(rows) - 1} rows, above the studio's limit MAX_RECORD_ROWS = "
+                        f"{MAX_RECORD_ROWS}; use a shorter voltage sequence", where=where)
     header = [c.strip() for c in rows[0]]
     if all(_is_number(c) for c in header if c):
         raise DataError("line 1 is data, not a header; insert the header line t_s,u_V",
@@ -189,8 +199,13 @@ def run_simulation(problem, controller=None, *, voltage: VoltageRecord | None = 
     prob = dataclasses.replace(problem, Ts_s=voltage.Ts_s)
     io = IOChain.direct()
     ctrl = OpenLoopVoltage(control_context(prob, io))
-    return simulate(prob, ctrl, scenarios=scenarios, io=io, seed=seed, quantize=quantize,
-                    r_ctrl=voltage.u_V, t_s=voltage.t_s)
+    try:
+        return simulate(prob, ctrl, scenarios=scenarios, io=io, seed=seed, quantize=quantize,
+                        r_ctrl=voltage.u_V, t_s=voltage.t_s)
+    except StudioError as exc:
+        if exc.where is None and "sub-steps" in exc.message:  # the file's step is too coarse
+            raise StudioError(exc.message, where=f"{voltage.path}: t_s") from None
+        raise
 
 
 def simulation_summary(result, problem, with_reference: bool = True) -> dict:
@@ -215,6 +230,7 @@ def simulation_summary(result, problem, with_reference: bool = True) -> dict:
     """
     from studio.metrics import tracking_metrics
 
+    result.require_finite(f"the {result.controller or 'open-loop'} run")
     t = result.t_s
     period = problem.reference_period_s() if with_reference else None
     if period is not None and t[-1] - t[0] < period * (1 - 1e-9):
@@ -286,11 +302,12 @@ def add_parser(sub):
     p.add_argument("--params", default=None, metavar="FILE",
                    help="tuned parameters (JSON from 'studio tune --out'); default: the "
                         "controller's defaults")
-    p.add_argument("--filter-order", type=int, default=None, metavar="N",
+    p.add_argument("--filter-order", type=filter_order_type(), default=None, metavar="N",
                    help="IMC filter order (without --params)")
     p.add_argument("--scenarios", action="store_true",
                    help="simulate the whole parameter-variation set (nominal first)")
-    p.add_argument("--seed", type=int, default=None, help="sensor-noise seed (default: problem's)")
+    p.add_argument("--seed", type=seed_type(),
+                   default=None, help="sensor-noise seed (default: problem's)")
     add_force(p)
     add_json(p)
     p.set_defaults(func=run)

@@ -5,7 +5,10 @@ from __future__ import annotations
 import json
 import sys
 
-from studio.commands._common import add_force, add_json, add_problem, load
+from studio.commands._common import (
+    add_force, add_json, add_problem, count_type, duration_type, filter_order_type,
+    iterations_type, load, seed_type)
+from studio.limits import MAX_WORKERS
 from studio.outputs import write_text
 
 from studio.controllers.registry import DESIGNABLE as CONTROLLER_NAMES
@@ -20,7 +23,7 @@ def add_parser(sub):
     p.add_argument("controller", choices=CONTROLLER_NAMES, metavar="CONTROLLER",
                    help=f"one of {', '.join(CONTROLLER_NAMES)}")
     add_problem(p)
-    p.add_argument("--filter-order", type=int, default=None, metavar="N",
+    p.add_argument("--filter-order", type=filter_order_type(), default=None, metavar="N",
                    help="IMC filter order (imc, imc2dof, mimc); default: enumerate 2, 3, 4")
     p.add_argument("--filter", dest="filter_type", choices=["lowpass", "slow-pole"], default=None,
                    help="IMC filter shape (imc, imc2dof): lowpass 1/(lambda s+1)^n (default) or "
@@ -29,11 +32,12 @@ def add_parser(sub):
                    help="aggregate over scenarios (default worst)")
     p.add_argument("--optimizer", choices=["gradient", "pso"], default="gradient",
                    help="gradient (exact CasADi derivatives, default) or pso")
-    p.add_argument("--seed", type=int, default=None, help="seed (default: the problem's)")
-    p.add_argument("--max-iter", type=int, default=None, help="optimiser iterations")
-    p.add_argument("--horizon-s", type=float, default=None,
+    p.add_argument("--seed", type=seed_type(), default=None, help="seed (default: the problem's)")
+    p.add_argument("--max-iter", type=iterations_type(), default=None, help="optimiser iterations")
+    p.add_argument("--horizon-s", type=duration_type(), default=None,
                    help="simulated time of the objective in s (default: three periods)")
-    p.add_argument("--workers", type=int, default=None,
+    p.add_argument("--workers", type=count_type(MAX_WORKERS, "MAX_WORKERS"),
+                   default=None,
                    help="evaluate scenarios on a local Dask cluster with N workers")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="evaluate scenarios on an existing Dask scheduler")

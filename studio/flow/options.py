@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 from studio.controllers.registry import DESIGNABLE, THESIS_CONTROLLERS
 from studio.errors import StudioError
+from studio.limits import MAX_FILTER_ORDER, MAX_ITERATIONS, MAX_PARTICLES, MAX_SAMPLES
 
 __all__ = ["CONTROLLERS", "FlowOptions"]
 
@@ -125,10 +126,24 @@ class FlowOptions:
                               "[hysteresis]) or 'identified' (least squares on the record)")
         if self.lsq_start not in ("box", "auto", "problem"):
             raise StudioError("lsq_start: choose 'box', 'auto' or 'problem'")
-        for name in ("pso_particles", "pso_max_iter", "pso_stall_iterations", "lsq_max_iter",
-                     "codegen_steps"):
-            if getattr(self, name) < 1:
-                raise StudioError(f"{name} must be >= 1")
+        if self.filter_order is not None and self.filter_order > MAX_FILTER_ORDER:
+            raise StudioError(f"filter_order must be <= {MAX_FILTER_ORDER} (the studio's limit "
+                              f"MAX_FILTER_ORDER), got {self.filter_order}")
+        bounds = {"pso_particles": MAX_PARTICLES, "pso_max_iter": MAX_ITERATIONS,
+                  "pso_stall_iterations": MAX_ITERATIONS, "lsq_max_iter": MAX_ITERATIONS,
+                  "codegen_steps": MAX_SAMPLES, "tune_max_iter": MAX_ITERATIONS}
+        for name, most in bounds.items():
+            value = getattr(self, name)
+            if value is None:
+                continue
+            if value < 1:
+                raise StudioError(f"{name} must be >= 1, got {value}")
+            if value > most:
+                raise StudioError(f"{name} must be <= {most} (the studio's limit), got {value}")
+        for name in ("tune_horizon_s", "codegen_sil_horizon_s"):
+            value = getattr(self, name)
+            if value is not None and not value > 0:
+                raise StudioError(f"{name} must be > 0 s, got {value}")
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)

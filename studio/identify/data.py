@@ -26,12 +26,16 @@ from pathlib import Path
 import numpy as np
 
 from studio.errors import DataError, StudioError
+from studio.limits import MAX_LENGTH_M, MAX_RECORD_BYTES, MAX_RECORD_ROWS, MAX_VOLTAGE_V
 
 __all__ = ["Record", "load_record", "write_record", "record_slice", "INPUT_COLUMNS",
            "STEP_RTOL"]
 
 #: Input columns recognised when ``input_column`` is not given, with their unit.
 INPUT_COLUMNS = {"u_V": "V", "u_N": "N"}
+
+#: Largest magnitude of a sample per column or input unit, and the limit's name
+_MAGNITUDE = {"x_m": (MAX_LENGTH_M, "MAX_LENGTH_M"), "V": (MAX_VOLTAGE_V, "MAX_VOLTAGE_V")}
 
 #: Relative tolerance of the uniform-step check, against the median step (see module docstring).
 STEP_RTOL = 1e-3
@@ -148,7 +152,8 @@ def load_record(path, input_column: str | None = None, min_samples: int = 2) -> 
         One line naming the file, the line or row, and the fix, for: a missing file, a missing or
         misnamed column, a row with the wrong number of cells, a non-numeric, NaN or inf cell,
         non-increasing time, a non-uniform step (beyond :data:`STEP_RTOL` of the median), fewer
-        than ``min_samples`` samples, or a constant input.
+        than ``min_samples`` samples, a constant input, or a file, a row count or a value beyond
+        the limits of :mod:`studio.limits` (size, rows, |x_m| and |u_V|).
     """
     p = Path(path)
     where = str(p)
@@ -156,6 +161,11 @@ def load_record(path, input_column: str | None = None, min_samples: int = 2) -> 
         raise DataError("file not found; check the path (records are CSV with header "
                         f"{_EXPECTED})", where=where)
     need = max(int(min_samples), 2)
+    size = p.stat().st_size
+    if size > MAX_RECORD_BYTES:
+        raise DataError(f"{size / 2 ** 20:.0f} MB, above the studio's limit MAX_RECORD_BYTES = "
+                        f"{MAX_RECORD_BYTES / 2 ** 20:.0f} MB; cut the record into shorter pieces",
+                        where=where)
 
     try:
         fh = open(p, newline="", encoding="utf-8-sig")  # -sig: tolerate a spreadsheet's BOM
@@ -210,6 +220,10 @@ def load_record(path, input_column: str | None = None, min_samples: int = 2) -> 
                     continue  # blank lines (a trailing newline, an editor's empty last line)
                 line = reader.line_num
                 loc = f"line {line} (data row {len(data) + 1})"
+                if len(data) >= MAX_RECORD_ROWS:
+                    raise DataError(f"{loc}: more than {MAX_RECORD_ROWS} data rows (the studio's "
+                                    "limit MAX_RECORD_ROWS); cut the record into shorter pieces",
+                                    where=where)
                 if len(row) != ncell:
                     raise DataError(
                         f"{loc}: {len(row)} cell(s), the header has {ncell}; fix the row's "
@@ -227,6 +241,12 @@ def load_record(path, input_column: str | None = None, min_samples: int = 2) -> 
                         raise DataError(
                             f"{loc}, column {name}: {cell!r} is not finite; remove or fill the "
                             "sample", where=where)
+                    most = _MAGNITUDE.get(name if name != in_col else unit)
+                    if most is not None and abs(v) > most[0]:
+                        raise DataError(
+                            f"{loc}, column {name}: |{cell}| is above the studio's limit "
+                            f"{most[1]} = {most[0]:g} {unit if name == in_col else 'm'}; check "
+                            "the column's unit (SI: m, V)", where=where)
                     values.append(v)
                 data.append((values[0], values[1], values[2]))
                 line_of.append(line)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from studio.errors import StudioError
 from studio.simulate import IOChain, simulate
 
 
@@ -55,6 +56,10 @@ class InProcessExecutor:
         return _metrics_chunk(problem, controller, scenarios)
 
 
+#: how long to wait for a Dask scheduler to answer, s
+CONNECT_TIMEOUT_S = 10.0
+
+
 class DaskExecutor:
     """Scenario chunks on a ``dask.distributed`` cluster.
 
@@ -80,7 +85,14 @@ class DaskExecutor:
             from dask.distributed import Client, LocalCluster
 
             if self.scheduler:
-                self._client = Client(self.scheduler)
+                try:
+                    self._client = Client(self.scheduler, timeout=CONNECT_TIMEOUT_S)
+                except (OSError, TimeoutError, ValueError) as exc:
+                    reason = str(exc).split("\n")[0]
+                    raise StudioError(f"cannot reach the Dask scheduler within "
+                                      f"{CONNECT_TIMEOUT_S:g} s ({reason}); check the address "
+                                      "(tcp://HOST:PORT) and that the scheduler runs",
+                                      where=f"--scheduler {self.scheduler}") from None
             else:
                 self._cluster = LocalCluster(n_workers=self.workers or 2, threads_per_worker=1,
                                              host="127.0.0.1", dashboard_address=None,
@@ -104,7 +116,13 @@ class DaskExecutor:
 
 
 def make_executor(workers: int | None = None, scheduler: str | None = None):
-    """In-process unless ``workers`` or ``scheduler`` is given."""
+    """In-process unless ``workers`` or ``scheduler`` is given.  A scheduler is connected to
+    here, before any work, so an unreachable address fails fast (:class:`StudioError`)."""
+    if workers is not None and workers < 1:
+        raise StudioError(f"need at least one worker, got {workers}", where="--workers")
     if workers or scheduler:
-        return DaskExecutor(workers=workers, scheduler=scheduler)
+        executor = DaskExecutor(workers=workers, scheduler=scheduler)
+        if scheduler:
+            executor._connect()
+        return executor
     return InProcessExecutor()

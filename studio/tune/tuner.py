@@ -309,10 +309,10 @@ def tune_factory(problem, factory, name: str, options: dict, *, objective: str =
             start_note = ""
             if optimizer == "gradient":
                 z0, start_note = _warm_start(obj, z0, objective, seed, history, progress)
-                z, converged, message = _gradient(obj, z0, objective, max_iter or 40, history)
+                z, converged, message = _gradient(obj, z0, objective, 40 if max_iter is None else max_iter, history)
                 message = start_note + message
             else:
-                z, converged, message = _pso(obj, z0, objective, max_iter or 60, seed, history,
+                z, converged, message = _pso(obj, z0, objective, 60 if max_iter is None else max_iter, seed, history,
                                              progress)
         except RuntimeError as exc:
             raise SolverError(f"tuning {name}: CasADi evaluation failed "
