@@ -262,10 +262,9 @@ def test_datagen_refuses_to_overwrite(short_problem, tmp_path, capsys):
                            "--duration", "0.1", "--out", out)
     assert_one_line_error(code, err, "--force")
     assert out.read_text() == "keep me\n"
-    with pytest.raises(SystemExit):  # argparse: unknown excitation
-        main(["datagen", "--problem", str(short_problem), "--excitation", "noise",
-              "--duration", "0.1", "--out", str(out)])
-    capsys.readouterr()
+    code, _, err = run_cli(capsys, "datagen", "--problem", short_problem, "--excitation",
+                           "noise", "--duration", "0.1", "--out", out)  # argparse refuses it
+    assert_one_line_error(code, err, "--excitation", "invalid choice")
 
 
 # -- bench ----------------------------------------------------------------------------------------

@@ -127,7 +127,8 @@ def _is_number(text: str) -> bool:
     return True
 
 
-def load_record(path, input_column: str | None = None, min_samples: int = 2) -> Record:
+def load_record(path, input_column: str | None = None, min_samples: int = 2,
+                check_limits: bool = True) -> Record:
     """Read and validate a record CSV.
 
     Parameters
@@ -140,6 +141,10 @@ def load_record(path, input_column: str | None = None, min_samples: int = 2) -> 
         if both are present, name one.
     min_samples : int, optional
         Fewest samples accepted (at least 2, to define a step).
+    check_limits : bool, optional
+        Refuse samples beyond the physical limits of :mod:`studio.limits` (|x_m| above
+        ``MAX_LENGTH_M``, |u_V| above ``MAX_VOLTAGE_V``: a unit mistake, not a stage).  False
+        reads any finite value (the format itself round-trips every double).
 
     Returns
     -------
@@ -242,7 +247,7 @@ def load_record(path, input_column: str | None = None, min_samples: int = 2) -> 
                             f"{loc}, column {name}: {cell!r} is not finite; remove or fill the "
                             "sample", where=where)
                     most = _MAGNITUDE.get(name if name != in_col else unit)
-                    if most is not None and abs(v) > most[0]:
+                    if check_limits and most is not None and abs(v) > most[0]:
                         raise DataError(
                             f"{loc}, column {name}: |{cell}| is above the studio's limit "
                             f"{most[1]} = {most[0]:g} {unit if name == in_col else 'm'}; check "

@@ -155,4 +155,4 @@ def test_verify_from_the_command_line(capsys, tmp_path):
     assert "in the loop (201 samples)" in out and "host instructions per step" in out
     code, _, err = _run(capsys, "mimc", "--problem", THESIS, "--verify", "--sil-horizon-s", "0",
                         "--out", str(tmp_path / "z"))
-    _one_line_error(code, err, "must be positive")
+    _one_line_error(code, err, "--sil-horizon-s", "must be > 0")

@@ -49,7 +49,7 @@ def test_force_input_is_recognised(tmp_path):
 
 def test_explicit_input_column_and_extra_columns(tmp_path):
     text = "t_s,r_m,v_V,x_m\n" + "".join(
-        f"{k * 0.5},{k},{(k % 3) * 1.0},{k * 2.0}\n" for k in range(6))
+        f"{k * 0.5},{k},{(k % 3) * 1.0},{k * 2.0e-6}\n" for k in range(6))
     rec = load_record(_write(tmp_path, text), input_column="v_V")
     assert rec.input_name == "v_V" and rec.input_unit == "V"
     assert np.array_equal(rec.u, [0, 1, 2, 0, 1, 2])
@@ -158,9 +158,12 @@ def test_round_trip_is_bit_identical(tmp_path):
     x[:5] = [0.1, 1.0 / 3.0, 5e-324, -0.0, 1.7976931348623157e308]
     p = tmp_path / "rt.csv"
     assert write_record(p, t, u, x) == p
-    rec = load_record(p)
+    rec = load_record(p, check_limits=False)
     for a, b in ((rec.t_s, t), (rec.u, u), (rec.x_m, x)):
         assert np.array_equal(a.view(np.uint64), b.view(np.uint64))
+    # the same file with the physical limits on: 1.8e308 m is a unit mistake, not a stage
+    with pytest.raises(DataError, match=r"line 6 \(data row 5\), column x_m: .*MAX_LENGTH_M"):
+        load_record(p)
 
 
 @settings(max_examples=30, deadline=None)
@@ -172,7 +175,7 @@ def test_round_trip_property(values):
     with tempfile.TemporaryDirectory() as d:
         p = Path(d) / "h.csv"
         write_record(p, t, u, v, input_name="u_N")
-        rec = load_record(p)
+        rec = load_record(p, check_limits=False)
     assert rec.input_name == "u_N"
     assert np.array_equal(rec.x_m.view(np.uint64), v.view(np.uint64))
 
