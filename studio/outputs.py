@@ -1,24 +1,46 @@
 """Everything the studio writes, written once: atomic files, staged directories, JSON values.
 
+Policy
+------
+Every command checks its outputs before the work (so that a mistake costs no minutes) and its
+final write refuses again to replace what appeared meanwhile: a concurrent run's file is never
+replaced unless the user passed ``--force``.  Callers pass the user's ``--force`` on, never
+``True``.  Up front, an output must name a file (not a directory) in an existing directory, or
+a directory whose nearest existing ancestor is a directory; and that directory must be
+writable, which is tested by creating and removing a temporary file in it (permission bits do
+not stop root, so :func:`os.access` is not enough).  Errors are one line naming the path and the
+fix.
+
 Files
 -----
 :func:`write_text` and :func:`write_bytes` (and :func:`atomic_file` for writers that want a
-path, such as matplotlib's ``savefig`` or a Parquet writer) write into a temporary file in the
-target's directory, flush it to disk and then move it into place:
+path, such as matplotlib's ``savefig`` or a Parquet writer) write into a temporary file
+``.NAME.*.tmp`` in the target's directory, flush it to disk and then move it into place:
 
 - without ``force`` with :func:`os.link`, which fails if the target exists: a file that appeared
   while the work ran (a concurrent run) is never replaced, and the error names it;
 - with ``force`` with :func:`os.replace` (atomic on POSIX).
 
 A reader sees the old file or the complete new one, never half of one; on any exception (and on
-Ctrl-C) the temporary file is removed.
+Ctrl-C, or SIGTERM turned into an exception by the CLI) the temporary file is removed.
 
 Directories
 -----------
-:class:`StagedDirectory` builds a directory under a temporary name beside its target and renames
-it into place when complete (:meth:`StagedDirectory.publish`); an existing target is renamed
-aside first and deleted only once the new one is in.  ``studio run`` publishes its report this
-way, ``studio codegen`` its C module.
+:class:`StagedDirectory` builds a directory under a temporary name ``.NAME.tmp-*`` beside its
+target and renames it into place when complete (:meth:`StagedDirectory.publish`) with a rename
+that refuses to replace anything (``renameat2(RENAME_NOREPLACE)`` where the kernel has it).
+``studio run`` publishes its report this way, ``studio codegen`` its C module.
+
+The published directory lists the studio's files in ``.studio-files`` (one relative path a
+line).  ``--force`` on an existing directory replaces only what the studio wrote there: the old
+directory is renamed aside, the new one renamed in, and every file of the old one that its
+``.studio-files`` does not list (a user's Makefile, notes) is moved into the new one; then the
+aside directory is deleted.  A user's file whose path the new output writes too is refused at
+publish, before anything is replaced, naming it.  A directory written before the listing
+existed is judged by the caller's ``legacy_owned`` rule (the documented layout of a report, the
+``files`` of ``codegen.json``); without one, every file in it counts as the user's.  Internal
+directories that are wholly the studio's (the stage cache) pass ``keep_unlisted=False`` and are
+replaced whole, without a listing.
 
 Columns
 -------
@@ -54,16 +76,39 @@ import numpy as np
 
 from studio.errors import StudioError
 
-__all__ = ["check_out_file", "atomic_file", "write_text", "write_bytes", "StagedDirectory",
-           "check_target", "json_safe", "private_tempdir", "csv_text", "write_csv", "read_csv",
+__all__ = ["check_out_file", "check_out_dir", "atomic_file", "write_text", "write_bytes", "StagedDirectory",
+           "check_target", "LISTING", "json_safe", "private_tempdir", "csv_text", "write_csv", "read_csv",
            "write_parquet", "read_parquet", "parquet_metadata"]
 
 
 # -- files ---------------------------------------------------------------------------------------
 
+def _probe_writable(directory: Path, where: str) -> None:
+    """Create and remove a temporary file in ``directory``: the only writability test that holds
+    for root (who ignores permission bits) and for read-only mounts."""
+    try:
+        fd, name = tempfile.mkstemp(dir=directory, prefix=".studio-probe-", suffix=".tmp")
+    except OSError as exc:
+        raise StudioError(f"cannot write in {str(directory)!r} ({exc.strerror}); choose another "
+                          "--out or make the directory writable", where=where) from None
+    os.close(fd)
+    os.unlink(name)
+
+
+def _existing_ancestor(path: Path, where: str) -> Path:
+    """The nearest existing ancestor of ``path`` (which is missing), refused if not a directory."""
+    parent = path.parent if str(path.parent) else Path(".")
+    while not (parent.exists() or parent.is_symlink()) and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise StudioError(f"{str(parent)!r} is not a directory; choose another --out",
+                          where=where)
+    return parent
+
+
 def check_out_file(path, force: bool) -> Path:
-    """Refuse an output file before any work: an existing one without ``force``, a missing
-    directory, a directory in its place.
+    """Refuse an output file before any work: an existing one without ``force``, a missing or
+    unwritable directory, a directory in its place.
 
     Parameters
     ----------
@@ -88,8 +133,37 @@ def check_out_file(path, force: bool) -> Path:
         raise StudioError("output exists; pass --force to overwrite it", where=str(path))
     parent = path.parent if str(path.parent) else Path(".")
     if not parent.is_dir():
+        if parent.exists():
+            raise StudioError(f"{str(parent)!r} is not a directory; choose another --out",
+                              where=str(path))
         raise StudioError("output directory does not exist; create it first",
                           where=str(parent))
+    _probe_writable(parent, str(path))
+    return path
+
+
+def check_out_dir(path) -> Path:
+    """Refuse, before any work, a directory that files are to be written into (created if
+    missing): a file in its place, a file among its ancestors, an unwritable directory.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The directory.
+
+    Returns
+    -------
+    pathlib.Path
+
+    Raises
+    ------
+    StudioError
+        One line naming the directory and the fix.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise StudioError("exists and is not a directory; choose another --out", where=str(path))
+    _probe_writable(path if path.is_dir() else _existing_ancestor(path, str(path)), str(path))
     return path
 
 
@@ -172,9 +246,16 @@ def private_tempdir(prefix: str) -> Path:
 
 # -- directories ---------------------------------------------------------------------------------
 
+#: the file of a published directory that lists the studio's files in it (see the module docstring)
+LISTING = ".studio-files"
+_LISTING_HEADER = ("# written by piezo-studio: its files in this directory, replaced or removed "
+                   "by --force; any other file is kept\n")
+
+
 def check_target(target, force: bool, what: str = "a report", allow_empty: bool = False) -> None:
-    """Refuse an existing output directory without ``force`` (an empty one too, unless
-    ``allow_empty``), and a target that is a file."""
+    """Refuse an output directory before any work: an existing one without ``force`` (an empty
+    one too, unless ``allow_empty``), a file in its place or among its ancestors, a parent that
+    cannot be written."""
     target = Path(target)
     if target.exists() and not target.is_dir():
         raise StudioError("exists and is not a directory; choose another --out",
@@ -182,6 +263,73 @@ def check_target(target, force: bool, what: str = "a report", allow_empty: bool 
     if target.exists() and not force and not (allow_empty and not any(target.iterdir())):
         raise StudioError(f"{what} exists here{' and is not empty' if allow_empty else ''}; "
                           "pass --force to replace it (or --out DIR)", where=str(target))
+    parent = target.parent if str(target.parent) else Path(".")
+    _probe_writable(parent if parent.is_dir() else _existing_ancestor(target.parent,
+                                                                       str(target)),
+                    str(target))
+
+
+_RENAME_NOREPLACE = 1
+_renameat2 = None
+
+
+def _rename_noreplace(src: Path, dst: Path) -> None:
+    """Rename ``src`` to ``dst``; :class:`FileExistsError` if ``dst`` exists, even if it appeared
+    a moment ago (``renameat2(RENAME_NOREPLACE)`` where available, else a check and a rename)."""
+    global _renameat2
+    if _renameat2 is None:
+        _renameat2 = False
+        try:
+            import ctypes
+            import ctypes.util
+
+            libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
+            fn = libc.renameat2
+            fn.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p,
+                           ctypes.c_uint]
+            fn.restype = ctypes.c_int
+            _renameat2 = fn
+        except (OSError, AttributeError):
+            pass
+    if _renameat2:
+        import ctypes
+        import errno
+
+        at_fdcwd = -100
+        if _renameat2(at_fdcwd, os.fsencode(src), at_fdcwd, os.fsencode(dst),
+                      _RENAME_NOREPLACE) == 0:
+            return
+        err = ctypes.get_errno()
+        if err not in (errno.EINVAL, errno.ENOSYS, errno.EOPNOTSUPP):
+            raise OSError(err, os.strerror(err), str(src), None, str(dst)) \
+                if err != errno.EEXIST else FileExistsError(err, os.strerror(err), str(dst))
+    if os.path.lexists(dst):  # no renameat2 (or not on this file system): two steps
+        raise FileExistsError(17, "File exists", str(dst))
+    os.rename(src, dst)
+
+
+def _entries(root: Path) -> list[str]:
+    """Relative POSIX paths of the files, symbolic links and empty directories under ``root``."""
+    found = []
+    for dirpath, dirnames, filenames in os.walk(root):
+        here = Path(dirpath)
+        for d in list(dirnames):
+            if (here / d).is_symlink():
+                dirnames.remove(d)
+                filenames.append(d)
+        if here != root and not dirnames and not filenames:
+            found.append(here.relative_to(root).as_posix())
+        found.extend((here / f).relative_to(root).as_posix() for f in filenames)
+    return sorted(found)
+
+
+def _read_listing(directory: Path):
+    """The set of paths of ``directory``'s listing, or None if it has none."""
+    try:
+        text = (directory / LISTING).read_text(encoding="utf-8")
+    except (FileNotFoundError, NotADirectoryError, UnicodeDecodeError):
+        return None
+    return {line for line in text.splitlines() if line and not line.startswith("#")}
 
 
 class StagedDirectory:
@@ -192,13 +340,22 @@ class StagedDirectory:
     target : str or os.PathLike
         The directory to (re)place.
     force : bool
-        Replace an existing non-empty ``target``; without it an existing one is a one-line
-        :class:`StudioError` (raised by the constructor, before any work is done, and again at
-        :meth:`publish`, in case another run wrote it meanwhile).
+        Replace an existing non-empty ``target`` (only the studio's files in it, see the module
+        docstring); without it an existing one is a one-line :class:`StudioError` (raised by the
+        constructor, before any work is done, and again at :meth:`publish`, in case another run
+        wrote it meanwhile).
     what : str
         What the directory holds, for the error message ("a report", "a C module").
     allow_empty : bool
         An existing empty ``target`` is no obstacle.
+    keep_unlisted : bool
+        Write the listing ``.studio-files`` and, on ``force``, keep the files of the old target
+        that its listing does not name (default).  False: the directory is wholly the studio's
+        (a cache entry) and is replaced whole.
+    legacy_owned : callable, optional
+        ``legacy_owned(target) -> callable or None``: for a target without a listing (written
+        before it existed), a rule ``owned(relative_posix_path) -> bool`` naming the studio's
+        files, or None if the target is not the studio's at all (every file is the user's).
 
     Examples
     --------
@@ -208,11 +365,13 @@ class StagedDirectory:
     """
 
     def __init__(self, target, force: bool = False, what: str = "a report",
-                 allow_empty: bool = False):
+                 allow_empty: bool = False, keep_unlisted: bool = True, legacy_owned=None):
         self.target = Path(target)
         self.force = bool(force)
         self.what = what
         self.allow_empty = allow_empty
+        self.keep_unlisted = keep_unlisted
+        self.legacy_owned = legacy_owned
         check_target(self.target, self.force, what, allow_empty)
         self.path: Path | None = None
         self.published = False
@@ -228,26 +387,94 @@ class StagedDirectory:
         _umask_mode(self.path, directory=True)
         return self
 
+    def _owned(self, directory: Path):
+        """The rule ``owned(rel) -> bool`` for the studio's files in an existing directory."""
+        listed = _read_listing(directory)
+        if listed is None:
+            rule = self.legacy_owned(directory) if self.legacy_owned is not None else None
+            return rule or (lambda rel: False)
+        parents = {q.as_posix() for rel in listed for q in Path(rel).parents}
+        return lambda rel: rel in listed or rel in parents
+
+    def _unlisted(self, directory: Path) -> list[str]:
+        """The entries of ``directory`` that are not the studio's (see the module docstring)."""
+        if not self.keep_unlisted or directory.is_symlink() or not directory.is_dir():
+            return []
+        owned = self._owned(directory)
+        return [rel for rel in _entries(directory) if rel != LISTING and not owned(rel)]
+
+    def _collision(self, rel: str) -> bool:
+        """Whether keeping the user's ``rel`` would clash with the staged output."""
+        new = self.path / rel
+        if os.path.lexists(new):
+            return True
+        return any(os.path.lexists(self.path / q) and not (self.path / q).is_dir()
+                   for q in Path(rel).parents if str(q) != ".")
+
     def publish(self) -> Path:
-        """Move the staged directory onto the target (see the module docstring)."""
+        """Move the staged directory onto the target (see the module docstring).
+
+        Raises
+        ------
+        StudioError
+            The target appeared meanwhile (without ``force``), or it holds a file of the user's
+            at a path the new output writes; nothing is replaced then.
+        """
         check_target(self.target, self.force, self.what, self.allow_empty)
+        if self.keep_unlisted:
+            files = [rel for rel in _entries(self.path) if rel != LISTING]
+            (self.path / LISTING).write_text(_LISTING_HEADER + "".join(f + "\n" for f in files),
+                                             encoding="utf-8")
+            for rel in self._unlisted(self.target):
+                if self._collision(rel):
+                    raise StudioError(
+                        f"{rel} here is not the studio's (not in {LISTING}) and the new output "
+                        "writes it too; move it away, or choose another --out",
+                        where=str(self.target))
         aside = None
         if self.target.exists() or self.target.is_symlink():
             aside = self.target.parent / f".{self.target.name}.old-{uuid.uuid4().hex[:8]}"
-            os.replace(self.target, aside)
+            _rename_noreplace(self.target, aside)
         try:
-            os.replace(self.path, self.target)
+            _rename_noreplace(self.path, self.target)
+        except FileExistsError:
+            if aside is not None:
+                try:
+                    _rename_noreplace(aside, self.target)
+                except OSError:
+                    raise StudioError(f"another run published here meanwhile; the previous "
+                                      f"directory is kept as {aside.name}",
+                                      where=str(self.target)) from None
+            raise StudioError(f"{self.what} appeared here while this run worked (another "
+                              "run?); nothing was replaced, run again with --force to replace "
+                              "it", where=str(self.target)) from None
         except BaseException:
             if aside is not None:
-                os.replace(aside, self.target)
+                _rename_noreplace(aside, self.target)
             raise
         self.published = True
         if aside is not None:
-            if aside.is_dir() and not aside.is_symlink():
-                shutil.rmtree(aside, ignore_errors=True)
-            else:
-                aside.unlink(missing_ok=True)
+            self._keep_unlisted_from(aside)
         return self.target
+
+    def _keep_unlisted_from(self, aside: Path) -> None:
+        """Move the user's entries of the old directory into the published one, then delete it."""
+        left = []
+        for rel in self._unlisted(aside):
+            src, dst = aside / rel, self.target / rel
+            try:
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                _rename_noreplace(src, dst)
+            except OSError:
+                left.append(rel)
+        if left:  # a file that appeared meanwhile where the new output wrote one: keep it
+            raise StudioError(f"published, but {left[0]} of the previous directory clashes with "
+                              f"the new output; it is kept in {aside}: move it back by hand",
+                              where=str(self.target))
+        if aside.is_dir() and not aside.is_symlink():
+            shutil.rmtree(aside, ignore_errors=True)
+        else:
+            aside.unlink(missing_ok=True)
 
     def discard(self) -> None:
         """Delete the staged directory (nothing else is touched)."""

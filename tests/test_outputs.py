@@ -154,8 +154,9 @@ def test_json_safe_modes():
 
 def test_staged_directory_keeps_the_old_one_until_publish(tmp_path):
     target = tmp_path / "report"
-    target.mkdir()
-    (target / "REPORT.md").write_text("old")
+    with StagedDirectory(target) as st:
+        (st.path / "REPORT.md").write_text("old")
+        st.publish()
     with pytest.raises(StudioError, match="--force"):
         StagedDirectory(target)
     with pytest.raises(RuntimeError):

@@ -24,10 +24,13 @@ def run_bench_tune(out_path="results/bench/tune.json", force: bool = False,
     from studio.tune.compare import compare
     from studio.tune.tuner import tune
 
+    from studio.outputs import check_out_file
+
     out = Path(out_path)
     if out.exists() and not force:
         raise StudioError("benchmark result exists; pass --force to overwrite it", where=str(out))
     out.parent.mkdir(parents=True, exist_ok=True)
+    check_out_file(out, force)  # fail before minutes of work, not after
     problem = load_problem(problem_path)
     t0 = time.perf_counter()
     imc = tune(problem, "imc", filter_order=2)
@@ -57,5 +60,5 @@ def run_bench_tune(out_path="results/bench/tune.json", force: bool = False,
         },
         "wall_s": {name: r.wall_s for name, r in comp.results.items()},
     }
-    write_text(out, json.dumps(doc, indent=2, default=float) + "\n", force=True)
+    write_text(out, json.dumps(doc, indent=2, default=float) + "\n", force=force)
     return doc

@@ -203,6 +203,18 @@ class CodegenResult:
         return relative_paths(d, e.out_dir)
 
 
+def legacy_owned(directory: Path):
+    """Which files of a module directory without a ``.studio-files`` listing the studio wrote:
+    ``codegen.json``, the sources its ``files`` name and ``build/`` (None if it has no
+    ``codegen.json``: then every file is the user's)."""
+    try:
+        files = set(json.loads((directory / "codegen.json").read_text(encoding="utf-8"))["files"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    files.add("codegen.json")
+    return lambda rel: rel in files or rel == "build" or rel.startswith("build/")
+
+
 def default_out_dir(problem, controller: str, precision: str) -> Path:
     """``build/codegen/<problem>/<controller>_<precision>`` (relative to the working directory)."""
     return Path("build") / "codegen" / problem.name / f"{controller}_{precision}"
@@ -283,7 +295,8 @@ def codegen(problem, controller_name: str, params=None, options: dict | None = N
     options = controller_options(controller_name, filter_order, options)
     out = Path(out_dir) if out_dir is not None else default_out_dir(problem, controller_name,
                                                                     precision)
-    staged = StagedDirectory(out, force, what="a C module", allow_empty=True)  # before any work
+    staged = StagedDirectory(out, force, what="a C module", allow_empty=True,  # before any work
+                             legacy_owned=legacy_owned)
 
     say(f"building {controller_name}")
     controller = build(problem, controller_name, params, options)

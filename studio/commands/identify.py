@@ -19,7 +19,7 @@ import json
 from pathlib import Path
 
 from studio.commands._common import add_force, add_json, add_problem, load
-from studio.outputs import write_text
+from studio.outputs import check_out_dir, write_text
 from studio.errors import DataError, StudioError
 
 __all__ = ["add_parser", "run", "identify", "fragment_toml"]
@@ -236,6 +236,7 @@ def run(args) -> int:
     if out is not None:
         if out.exists() and not out.is_dir():
             raise StudioError("--out must be a directory", where=str(out))
+        check_out_dir(out)  # a file among its parents, or not writable
         # Refuse before minutes of fitting, not after.
         existing = [str(p) for p in _targets(out, methods) if p.exists()]
         if existing and not args.force:

@@ -105,7 +105,8 @@ class StageCache:
         entry = self._entry(stage, key)
         try:
             # another run may store the same entry meanwhile: equal keys mean equal results
-            with StagedDirectory(entry, force=True, what="a cache entry") as staged:
+            with StagedDirectory(entry, force=True, what="a cache entry",
+                                 keep_unlisted=False) as staged:
                 (staged.path / "result.json").write_text(
                     json.dumps({"format": CACHE_FORMAT, "stage": stage, "result": result}),
                     encoding="utf-8")

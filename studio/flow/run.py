@@ -64,6 +64,21 @@ def planned_stages(problem, options: FlowOptions) -> list[str]:
     return names + ["report"]
 
 
+#: the files and directories of a report (see :mod:`studio.flow.report`)
+_REPORT_FILES = ("REPORT.md", "report.html", "results.json", "manifest.json")
+_REPORT_DIRS = ("figures", "timeseries", "identification", "c")
+
+
+def legacy_owned(directory: Path):
+    """Which files of a report directory without a ``.studio-files`` listing the studio wrote:
+    the report's documented layout (None if it has no ``manifest.json``: then every file is the
+    user's)."""
+    if not (directory / "manifest.json").is_file():
+        return None
+    return lambda rel: rel in _REPORT_FILES or rel in _REPORT_DIRS \
+        or rel.split("/", 1)[0] in _REPORT_DIRS
+
+
 def default_out_dir(problem) -> Path:
     """``results/<problem name>`` (relative to the working directory)."""
     return Path("results") / problem.name
@@ -114,7 +129,7 @@ def run_flow(problem, out_dir=None, options: FlowOptions | None = None, *, force
     if progress is None:
         progress = isatty(sys.stderr)
     plan = planned_stages(problem, options)
-    staged = StagedDirectory(target, force=force)
+    staged = StagedDirectory(target, force=force, legacy_owned=legacy_owned)
     runner = None
     try:
         with signals_as_exceptions(), staged, Display(progress, len(plan)) as display:

@@ -325,13 +325,8 @@ def write_record(path, t_s, u, x_m, input_name: str = "u_V", force: bool = False
             f"input_name {input_name!r} must be <name>_<unit>, e.g. u_V or u_N", where=where)
     from studio.outputs import write_csv
 
-    if p.exists() and not force:
-        raise StudioError("file exists; pass force=True to overwrite it, or choose another path",
-                          where=where)
-    directory = p.parent if str(p.parent) else Path(".")
-    if not directory.is_dir():
-        raise StudioError(f"directory {str(directory)!r} does not exist; create it first",
-                          where=where)
+    # write_csv refuses an existing file (without force), a missing or unwritable directory, and
+    # a file that appears while it writes (a concurrent run)
     write_csv(p, cols, force=force)
     return p
 

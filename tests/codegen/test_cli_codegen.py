@@ -46,7 +46,7 @@ def test_default_out_dir_and_json(capsys, tmp_path, monkeypatch):
     assert Path(d["out_dir"]) == Path("build/codegen/thesis/mimc_float")
     assert d["controller"] == "mimc" and d["precision"] == "float" and d["verified"] is False
     assert sorted(p.name for p in out_dir.iterdir()) == [
-        "codegen.json", "dsk6713_main.c", "main.c", "mimc.c", "mimc.h"]
+        ".studio-files", "codegen.json", "dsk6713_main.c", "main.c", "mimc.c", "mimc.h"]
     assert [p.name for p in out_dir.parent.iterdir()] == ["mimc_float"]  # no temporary left
 
 
@@ -60,8 +60,11 @@ def test_existing_out_dir_needs_force(capsys, tmp_path):
     code, _, err = _run(capsys, "ff", "--problem", THESIS, "--out", str(out), "--force",
                         "--precision", "double")
     assert code == 0, err
+    # --force replaces only what the studio writes: the user's file stays (not listed)
     assert sorted(p.name for p in out.iterdir()) == [
-        "codegen.json", "dsk6713_main.c", "ff.c", "ff.h", "main.c"]
+        ".studio-files", "codegen.json", "dsk6713_main.c", "ff.c", "ff.h", "keep.txt", "main.c"]
+    assert (out / "keep.txt").read_text() == "mine"
+    assert "keep.txt" not in (out / ".studio-files").read_text()
     assert json.loads((out / "codegen.json").read_text())["precision"] == "double"
     assert [p.name for p in tmp_path.iterdir()] == ["c"]
 

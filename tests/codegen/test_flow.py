@@ -138,7 +138,7 @@ def test_output_written_atomically(problem, tmp_path):
     res = codegen(problem, "ff", out_dir=out)
     assert res.export.out_dir == out and res.export.header.parent == out
     assert sorted(p.name for p in out.iterdir()) == [
-        "codegen.json", "dsk6713_main.c", "ff.c", "ff.h", "main.c"]
+        ".studio-files", "codegen.json", "dsk6713_main.c", "ff.c", "ff.h", "main.c"]
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no leftovers
     assert json.loads((out / "codegen.json").read_text())["files"] == [
         "ff.h", "ff.c", "main.c", "dsk6713_main.c"]

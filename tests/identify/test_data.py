@@ -186,7 +186,7 @@ def test_atomic_write_leaves_no_temp_files_and_refuses_overwrite(tmp_path):
     before = p.read_bytes()
     with pytest.raises(StudioError) as err:
         write_record(p, t, 2 * u, u)
-    assert "force=True" in str(err.value) and str(p) in str(err.value)
+    assert "--force" in str(err.value) and str(p) in str(err.value)
     assert p.read_bytes() == before
     write_record(p, t, 2 * u, u, force=True)
     assert np.array_equal(load_record(p).u, 2 * u)
