@@ -263,10 +263,7 @@ def check_target(target, force: bool, what: str = "a report", allow_empty: bool 
     if target.exists() and not force and not (allow_empty and not any(target.iterdir())):
         raise StudioError(f"{what} exists here{' and is not empty' if allow_empty else ''}; "
                           "pass --force to replace it (or --out DIR)", where=str(target))
-    parent = target.parent if str(target.parent) else Path(".")
-    _probe_writable(parent if parent.is_dir() else _existing_ancestor(target.parent,
-                                                                       str(target)),
-                    str(target))
+    _probe_writable(_existing_ancestor(target, str(target)), str(target))
 
 
 _RENAME_NOREPLACE = 1
@@ -420,19 +417,22 @@ class StagedDirectory:
             The target appeared meanwhile (without ``force``), or it holds a file of the user's
             at a path the new output writes; nothing is replaced then.
         """
+        # what is there now may be replaced (if the check allows); what appears from here on is
+        # another run's, and the rename below refuses to replace it
+        existed = self.target.exists() or self.target.is_symlink()
         check_target(self.target, self.force, self.what, self.allow_empty)
         if self.keep_unlisted:
             files = [rel for rel in _entries(self.path) if rel != LISTING]
             (self.path / LISTING).write_text(_LISTING_HEADER + "".join(f + "\n" for f in files),
                                              encoding="utf-8")
-            for rel in self._unlisted(self.target):
+            for rel in self._unlisted(self.target) if existed else ():
                 if self._collision(rel):
                     raise StudioError(
                         f"{rel} here is not the studio's (not in {LISTING}) and the new output "
                         "writes it too; move it away, or choose another --out",
                         where=str(self.target))
         aside = None
-        if self.target.exists() or self.target.is_symlink():
+        if existed:
             aside = self.target.parent / f".{self.target.name}.old-{uuid.uuid4().hex[:8]}"
             _rename_noreplace(self.target, aside)
         try:
