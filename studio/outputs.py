@@ -59,6 +59,9 @@ paths) to JSON values.  ``nonfinite="null"`` (the default) gives strict JSON for
 and ``--json``; ``"keep"`` leaves NaN and infinities as floats (the stage cache's JSON allows
 them, so a cached result reads back exactly); ``float_format`` and ``drop_key`` let the manifest
 build its canonical hashing form on the same walk.
+
+The module is long because it is the one place where the studio writes: split, the policy above
+would live in two places.
 """
 
 from __future__ import annotations

@@ -37,7 +37,8 @@ def add_parser(sub):
                    help="arithmetic of the module (default float, the C6713's fast FPU path)")
     p.add_argument("--out", default=None, metavar="DIR",
                    help="output directory (default build/codegen/<problem>/"
-                        "<controller>_<precision>); an existing non-empty one needs --force")
+                        "<controller>_<precision>); an existing non-empty one needs --force, "
+                        "which replaces only the studio's files in it")
     p.add_argument("--prefix", default=None,
                    help="C symbol prefix (default the controller name, '-' as '_')")
     p.add_argument("--verify", action="store_true",

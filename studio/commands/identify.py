@@ -10,7 +10,8 @@ values), prints the estimates with standard errors, and with ``--out DIR`` write
 - ``convergence.png``: best RMS against model evaluations for each method;
 - ``result.json``: everything, including the histories.
 
-Nothing is overwritten without ``--force``; every file is written atomically.
+Nothing is overwritten without ``--force`` (nor a file a concurrent run wrote meanwhile); every
+file is written atomically (:mod:`studio.outputs`).
 """
 
 from __future__ import annotations

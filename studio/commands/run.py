@@ -26,7 +26,8 @@ def add_parser(sub):
                         "compare every hash of its manifest")
     p.add_argument("--out", default=None, metavar="DIR",
                    help="report directory (default results/<problem name>)")
-    p.add_argument("--force", action="store_true", help="replace an existing report")
+    p.add_argument("--force", action="store_true",
+                   help="replace an existing report (the studio's files; others are kept)")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress display")
     p.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
     p.add_argument("--cache-dir", default=None, metavar="DIR",
