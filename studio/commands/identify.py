@@ -10,7 +10,8 @@ values), prints the estimates with standard errors, and with ``--out DIR`` write
 - ``convergence.png``: best RMS against model evaluations for each method;
 - ``result.json``: everything, including the histories.
 
-Nothing is overwritten without ``--force``; every file is written atomically.
+Nothing is overwritten without ``--force`` (nor a file a concurrent run wrote meanwhile); every
+file is written atomically (:mod:`studio.outputs`).
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from pathlib import Path
 
 from studio.commands._common import (
     add_force, add_json, add_problem, iterations_type, load, number_type, seed_type)
-from studio.outputs import write_text
+from studio.outputs import check_out_dir, write_text
 from studio.errors import DataError, StudioError
 
 __all__ = ["add_parser", "run", "identify", "fragment_toml"]
@@ -237,6 +238,7 @@ def run(args) -> int:
     if out is not None:
         if out.exists() and not out.is_dir():
             raise StudioError("--out must be a directory", where=str(out))
+        check_out_dir(out)  # a file among its parents, or not writable
         # Refuse before minutes of fitting, not after.
         existing = [str(p) for p in _targets(out, methods) if p.exists()]
         if existing and not args.force:
