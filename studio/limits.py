@@ -65,7 +65,7 @@ def is_number(value) -> bool:
 
 def number(value, where: str, *, integer: bool = False, positive: bool = False,
            nonnegative: bool = False, at_most: float | None = None, limit_name: str = "",
-           at_least: float | None = None) -> float | int:
+           at_least: float | None = None, error: type = StudioError) -> float | int:
     """Check one number read from a file or an option; return it as ``float`` (or ``int``).
 
     Parameters
@@ -81,6 +81,8 @@ def number(value, where: str, *, integer: bool = False, positive: bool = False,
     at_least, at_most : float, optional
         Bounds (inclusive); ``limit_name`` names the constant of this module that sets
         ``at_most``, so the message says which limit was hit.
+    error : type
+        The :class:`StudioError` subclass raised (e.g. ``ProblemError`` for a problem file).
 
     Raises
     ------
@@ -89,23 +91,23 @@ def number(value, where: str, *, integer: bool = False, positive: bool = False,
     """
     if integer:
         if not isinstance(value, numbers.Integral) or isinstance(value, (bool, np.bool_)):
-            raise StudioError(f"expected an integer, got {_show(value)}", where=where)
+            raise error(f"expected an integer, got {_show(value)}", where=where)
         out = int(value)
     else:
         if not is_number(value):
-            raise StudioError(f"expected a number, got {_show(value)}", where=where)
+            raise error(f"expected a number, got {_show(value)}", where=where)
         out = float(value)
         if not math.isfinite(out):
-            raise StudioError(f"expected a finite number, got {out!r}", where=where)
+            raise error(f"expected a finite number, got {out!r}", where=where)
     if positive and not out > 0:
-        raise StudioError(f"must be > 0, got {out!r}", where=where)
+        raise error(f"must be > 0, got {out!r}", where=where)
     if nonnegative and not out >= 0:
-        raise StudioError(f"must be >= 0, got {out!r}", where=where)
+        raise error(f"must be >= 0, got {out!r}", where=where)
     if at_least is not None and out < at_least:
-        raise StudioError(f"must be >= {at_least:g}, got {out!r}", where=where)
+        raise error(f"must be >= {at_least:g}, got {out!r}", where=where)
     if at_most is not None and out > at_most:
         what = f" (the studio's limit {limit_name})" if limit_name else ""
-        raise StudioError(f"must be <= {at_most:g}{what}, got {out!r}", where=where)
+        raise error(f"must be <= {at_most:g}{what}, got {out!r}", where=where)
     return out
 
 

@@ -18,7 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from studio.errors import ProblemError
+from studio.errors import ProblemError, StudioError
+from studio.limits import number
 from studio.models.hysteresis import make_hysteresis
 from studio.models.plant import PLANT_KEYS, LinearParams, Plant
 from studio.models.stage import StageSpec, parse_stage, parse_truth
@@ -340,12 +341,16 @@ def parse_problem(data: dict, path: str = "<problem>", sha256: str = "") -> Prob
     reference = ReferenceSpec(signal=ref.get("signal", "rectified_sine"),
                               duration_s=_number(ref, "duration_s", path, "reference"),
                               options={k: v for k, v in ref.items() if k not in ("signal", "duration_s")})
+    for key, val in reference.options.items():  # exact types first, naming the key
+        for i, v in enumerate(val if isinstance(val, list) else [val]):
+            where = f"{path}: reference.{key}" + (f"[{i}]" if isinstance(val, list) else "")
+            number(v, where, integer=key == "seed", error=ProblemError)
     try:
         from studio.signals import make_signal
 
         make_signal(reference.signal, np.linspace(0.0, reference.duration_s, 5), **reference.options)
-    except Exception as exc:  # the signal library reports what is wrong
-        raise _err(path, "reference", f"{exc}") from None
+    except StudioError as exc:  # the signal library reports what is wrong
+        raise _err(path, "reference", exc.message) from None
 
     control = data["control"]
     for key in control:

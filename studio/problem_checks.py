@@ -30,6 +30,11 @@ __all__ = ["check_problem"]
 EXCITATIONS = ("multisine", "sine", "triangle", "chirp", "staircase")
 
 
+def _number(value, where: str, **rules):
+    """:func:`studio.limits.number`, refusing with a :class:`ProblemError`."""
+    return limits.number(value, where, error=ProblemError, **rules)
+
+
 def _err(problem, key: str, msg: str) -> ProblemError:
     return ProblemError(msg, where=f"{problem.path}: {key}")
 
@@ -86,16 +91,10 @@ def _check_horizon(problem) -> None:
 def _check_reference(problem) -> None:
     ref = problem.reference
     nyquist_Hz = 0.5 / problem.Ts_s
-    for key, val in ref.options.items():
+    for key, val in ref.options.items():  # types were checked by parse_problem
         where = f"reference.{key}"
-        if isinstance(val, list):
-            for i, v in enumerate(val):
-                limits.number(v, f"{problem.path}: {where}[{i}]")
+        if isinstance(val, list) or key == "seed":
             continue
-        if key == "seed":
-            limits.number(val, f"{problem.path}: {where}", integer=True, nonnegative=True)
-            continue
-        limits.number(val, f"{problem.path}: {where}")
         if key.endswith("_Hz") and not abs(val) < nyquist_Hz:
             raise _err(problem, where, f"{val:g} Hz is not below the Nyquist frequency "
                        f"{nyquist_Hz:g} Hz of control.period_s = {problem.Ts_s:g} s; the sampled "
@@ -198,11 +197,11 @@ def _check_identification(problem) -> None:
     for key, val in ident.options.items():
         where = f"{problem.path}: identification.{key}"
         if key in ("n_tones", "seed"):
-            limits.number(val, where, integer=True, positive=key == "n_tones",
+            _number(val, where, integer=True, positive=key == "n_tones",
                           nonnegative=True, at_most=limits.MAX_TONES if key == "n_tones" else None,
                           limit_name="MAX_TONES")
         elif limits.is_number(val):
-            limits.number(val, where)
+            _number(val, where)
     if ident.record:
         return  # a measured record: the excitation is not used (the flow checks the file)
     import dataclasses

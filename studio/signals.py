@@ -226,8 +226,9 @@ def staircase(t_s, levels_m, step_duration_s: float) -> np.ndarray:
     d = _positive("staircase", "step_duration_s", step_duration_s)
     # On a grid t = k Ts with d a multiple of Ts, t/d can land just below an integer (0.3/0.1 =
     # 2.9999999999999996); the small bias puts such instants on the step they belong to.
-    k = np.floor(t / d + 1e-9).astype(np.int64)
-    return levels[np.clip(k, 0, levels.size - 1)]
+    # clip before the integer cast: t / d is inf for a vanishing step (the last level holds)
+    k = np.clip(np.floor(t / d + 1e-9), 0, levels.size - 1).astype(np.int64)
+    return levels[k]
 
 
 def chirp(t_s, amplitude_m: float, f0_Hz: float, f1_Hz: float, duration_s: float,
