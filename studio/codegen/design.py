@@ -3,7 +3,9 @@
 :func:`controller_options` maps ``--filter-order`` onto the constructor of the IMC family,
 :func:`build` designs the named controller for a problem with user errors as one-line messages,
 and :func:`describe` writes the text of the generated files' headers: what the controller is,
-how to call it (units, timing, reference preview) and its parameters.
+how to call it (units, timing, reference preview) and its parameters.  :func:`input_limit` is the
+bound on the inputs beyond which the generated step rejects a sample (see
+:mod:`studio.codegen.export`).
 """
 
 from __future__ import annotations
@@ -14,7 +16,10 @@ from studio.controllers.base import Controller
 from studio.controllers.registry import FILTER_ORDER
 from studio.errors import StudioError
 
-__all__ = ["build", "controller_options", "describe"]
+__all__ = ["INPUT_LIMIT_FACTOR", "build", "controller_options", "describe", "input_limit"]
+
+#: Margin of :func:`input_limit` over the largest position the problem knows.
+INPUT_LIMIT_FACTOR = 10.0
 
 
 def controller_options(name: str, filter_order: int | None = None,
@@ -150,3 +155,38 @@ def describe(problem, controller: Controller, options: dict) -> str:
     lines += [f"  {k} = {_format_value(v)}" for k, v in controller.params.items()]
     return "\n".join(lines)
 
+
+
+def input_limit(problem) -> tuple[float, str]:
+    """Largest ``|r_m|``, ``|y_m|`` in m the exported step accepts, and why, for the header.
+
+    The bound is :data:`INPUT_LIMIT_FACTOR` times the largest magnitude among the sensor's range
+    and the problem's reference.  A working sensor cannot read beyond its range (its ADC clips)
+    and no reference beyond it can be tracked or checked, so a larger sample is a fault; the
+    factor leaves room for another trajectory or a re-zeroed sensor without a new export, and
+    keeps the controllers' arithmetic (differences over ``Ts^2``, squares of positions) decades
+    away from overflow, in single precision too.
+
+    Parameters
+    ----------
+    problem : studio.problem.Problem
+        The problem (sensor range, reference).
+
+    Returns
+    -------
+    limit_m : float
+        The bound, m.
+    reason : str
+        One sentence on how it was derived, for the generated header.
+    """
+    import numpy as np
+
+    s = problem.sensor
+    ref_m = float(np.max(np.abs(problem.reference_m()), initial=0.0))
+    largest_m = max(abs(s.range_min_m), abs(s.range_max_m), ref_m)
+    limit_m = INPUT_LIMIT_FACTOR * largest_m
+    reason = (f"{INPUT_LIMIT_FACTOR:g} times the largest position of problem '{problem.name}' "
+              f"(sensor range [{s.range_min_m:g}, {s.range_max_m:g}] m, reference peak "
+              f"{ref_m:g} m): a working sensor reads nothing beyond its range, and the margin "
+              "keeps the controller's arithmetic far from overflow.")
+    return limit_m, reason

@@ -6,12 +6,30 @@ parameters ``p`` and initial state, and writes
 
 - ``<prefix>.h`` / ``<prefix>.c``: ``<prefix>_init`` / ``<prefix>_step`` around the kernel that
   :class:`casadi.CodeGenerator` writes, parameters and initial state as ``static const`` arrays,
-  the state in a caller-owned struct, output clamp and non-finite input handling;
+  the state in a caller-owned struct, output clamp and the handling of hostile inputs (below);
 - ``main.c``: a host harness (``r y`` lines in, ``u`` lines out);
 - ``dsk6713_main.c``: a TMS320C6713 DSK skeleton for Code Composer Studio.
 
 The generated code is C89 without dynamic memory, recursion, VLAs or ``long long``.  In float
 precision it contains no double arithmetic (see :mod:`studio.codegen.floatify`).
+
+Hostile inputs
+--------------
+``<prefix>_step`` recovers from any input sequence.  Its rules (also in the generated header and
+source; :class:`studio.codegen.sil.ModelController` follows the same ones):
+
+- a step whose ``r_m`` or ``y_m`` is NaN, infinite or larger in magnitude than
+  ``<PREFIX>_INPUT_LIMIT_M`` (``input_limit_m``, in the module's precision) is *rejected*: the
+  state is left as it is and the last valid output is held, so the sample has no effect on any
+  later step;
+- a subnormal input is replaced by a zero of its sign (the C67x FPU reads it so);
+- a step whose kernel output or next state is not finite is rejected the same way; after
+  :data:`RESET_AFTER` such steps in a row the state is reset to ``state0`` (a finite state that
+  overflows whatever the input, e.g. a huge sample stored in a reference history, cannot stick),
+  with the output still held;
+- ``n_rejected`` counts rejected steps, ``n_reset`` the resets.
+
+An accepted step computes exactly what it computed before these checks existed.
 """
 
 from __future__ import annotations
@@ -40,6 +58,16 @@ PRECISIONS = ("float", "double")
 INPUT_NAMES = ("state", "r", "y", "p")
 OUTPUT_NAMES = ("u", "state_next")
 _IDENT = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
+#: Input limit in m when the caller gives none: a fixed physical bound.  No piezo stage travels a
+#: metre, and 1 m is decades below the magnitudes at which the controllers' arithmetic (reference
+#: derivatives over Ts^2, squares of positions) overflows single precision.
+DEFAULT_INPUT_LIMIT_M = 1.0
+DEFAULT_INPUT_LIMIT_REASON = ("A fixed physical bound: no piezo stage travels a metre, and the "
+                              "controller's arithmetic\n * stays far from overflow below it.")
+#: Non-finite kernel results in a row after which the generated step resets the state: one or two
+#: may come from a single extreme (in-range) sample and leave the state usable, a third means the
+#: state itself overflows; the recovery costs at most this many held periods.
+RESET_AFTER = 3
 
 
 @dataclass(frozen=True)
@@ -75,6 +103,10 @@ class ExportResult:
         Notes from the export (e.g. constants that underflow in single precision).
     Ts_s : float or None
         Control period in s, if given (used by the DSK skeleton's timer).
+    input_limit_m : float
+        Largest accepted ``|r_m|``, ``|y_m|`` in m (see the module docstring).
+    reset_after : int
+        Non-finite kernel results in a row that reset the state (:data:`RESET_AFTER`).
     """
 
     prefix: str
@@ -94,6 +126,8 @@ class ExportResult:
     description: str = ""
     warnings: tuple[str, ...] = ()
     Ts_s: float | None = None
+    input_limit_m: float = DEFAULT_INPUT_LIMIT_M
+    reset_after: int = RESET_AFTER
 
     @property
     def real_type(self) -> str:
@@ -119,6 +153,8 @@ class ExportResult:
             "u_min_V": self.u_min_V,
             "u_max_V": self.u_max_V,
             "Ts_s": self.Ts_s,
+            "input_limit_m": self.input_limit_m,
+            "reset_after": self.reset_after,
             "description": self.description,
             "warnings": list(self.warnings),
         }
@@ -127,6 +163,14 @@ class ExportResult:
 def _template(name: str) -> string.Template:
     text = resources.files("studio.codegen").joinpath("templates", name).read_text()
     return string.Template(text)
+
+
+def _comment_lines(text: str, width: int = 92) -> str:
+    """``text`` wrapped as the continuation lines `` * ...`` of a C block comment."""
+    import textwrap
+
+    lines = textwrap.wrap(" ".join(text.split()).replace("*/", "* /"), width)
+    return "\n".join(f" * {ln}" for ln in lines)
 
 
 def _literal(value: float, precision: str) -> str:
@@ -372,6 +416,8 @@ def export_controller(
     description: str = "",
     *,
     Ts_s: float | None = None,
+    input_limit_m: float | None = None,
+    input_limit_reason: str | None = None,
 ) -> ExportResult:
     """Write the C module of a controller, its host harness and its DSK skeleton.
 
@@ -398,6 +444,12 @@ def export_controller(
         Text for the file headers (what the controller is, where it came from).
     Ts_s : float, optional
         Control period in s, written to the header and used by the DSK skeleton's timer.
+    input_limit_m : float, optional
+        Largest ``|r_m|`` and ``|y_m|`` in m the step accepts (rounded to the precision); beyond
+        it a sample is rejected like a NaN.  Default :data:`DEFAULT_INPUT_LIMIT_M`;
+        :func:`studio.codegen.design.input_limit` derives one from a problem's sensor range.
+    input_limit_reason : str, optional
+        Why that limit, one or two sentences for the header (default: the fixed bound's reason).
 
     Returns
     -------
@@ -430,6 +482,15 @@ def export_controller(
         )
     if Ts_s is not None and not (np.isfinite(Ts_s) and Ts_s > 0):
         raise CodegenError(f"Ts_s={Ts_s} must be a positive period in s")
+    if input_limit_m is None:
+        input_limit_m = DEFAULT_INPUT_LIMIT_M
+        input_limit_reason = input_limit_reason or DEFAULT_INPUT_LIMIT_REASON
+    input_limit_reason = input_limit_reason or "Set at export (input_limit_m)."
+    input_limit_m = float(input_limit_m)
+    real_max = float(np.finfo(np.float32 if precision == "float" else np.float64).max)
+    if not (np.isfinite(input_limit_m) and 0 < input_limit_m <= real_max):
+        raise CodegenError(f"input_limit_m={input_limit_m} must be a positive bound in m, at most "
+                           f"{real_max:g} in {precision}")
 
     fun = prepare_function(fun)
     n_state = fun.numel_in("state")
@@ -509,6 +570,10 @@ def export_controller(
         "p_values": _array_body(p, precision, max(n_param, 1)),
         "state0_values": _array_body(state0, precision, state_len),
         "REAL_MAX": "FLT_MAX" if precision == "float" else "DBL_MAX",
+        "REAL_MIN": "FLT_MIN" if precision == "float" else "DBL_MIN",
+        "input_limit_lit": _literal(input_limit_m, precision),
+        "input_limit_reason": _comment_lines(input_limit_reason),
+        "reset_after": str(RESET_AFTER),
         "sz_arg": str(fun.sz_arg()),
         "sz_res": str(fun.sz_res()),
         "i_state": str(fun.index_in("state")),
@@ -564,4 +629,6 @@ def export_controller(
         description=description,
         warnings=tuple(dict.fromkeys(warnings)),
         Ts_s=None if Ts_s is None else float(Ts_s),
+        input_limit_m=input_limit_m,
+        reset_after=RESET_AFTER,
     )

@@ -3,7 +3,8 @@
 :func:`codegen` is what ``studio codegen`` runs.  It builds the controller for a problem
 (:func:`studio.codegen.design.build`), exports its CasADi step function
 ``step(state, r, y, p) -> (u, state_next)`` with its parameter vector and initial state
-(:func:`studio.codegen.export.export_controller`; voltage limits and period from the problem) and,
+(:func:`studio.codegen.export.export_controller`; voltage limits, period and input limit
+(:func:`studio.codegen.design.input_limit`) from the problem) and,
 with ``verify=True``, proves the C equal to what was simulated and tuned:
 
 (a) the library's :func:`studio.codegen.verify.verify`: strict C89 builds with every host
@@ -33,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from studio.codegen.callgrind import instructions_per_step, valgrind_available
-from studio.codegen.design import build, controller_options, describe
+from studio.codegen.design import build, controller_options, describe, input_limit
 from studio.codegen.errors import CodegenError
 from studio.codegen.export import PRECISIONS, export_controller
 from studio.codegen.loop import check_loop, loop_check_ok, loop_time, make_loop
@@ -291,11 +292,13 @@ def codegen(problem, controller_name: str, params=None, options: dict | None = N
     with staged:
         tmp = staged.path.absolute()  # so that every recorded path is found by moved()
         say(f"exporting {controller_name} ({precision})")
+        limit_m, limit_reason = input_limit(problem)
         try:
             export = export_controller(
                 controller.function(), controller.param_vector(), controller.init(), prefix, tmp,
                 precision, problem.actuator.u_min_V, problem.actuator.u_max_V,
-                describe(problem, controller, options), Ts_s=problem.Ts_s)
+                describe(problem, controller, options), Ts_s=problem.Ts_s,
+                input_limit_m=limit_m, input_limit_reason=limit_reason)
         except CodegenError as exc:
             raise CodegenError(f"controller '{controller_name}' cannot be exported: {exc}") \
                 from None

@@ -3,10 +3,12 @@
 :class:`CController` loads the shared library of an exported module with :mod:`ctypes` and runs
 ``<prefix>_init`` / ``<prefix>_step`` exactly as the DSP would, so the closed loop can be
 simulated with the Python plant and the C controller.  :class:`ModelController` runs the same
-step logic (non-finite rejection, clamp) on the exported CasADi function -- in double with CasADi,
-in float with :class:`studio.codegen.float32_eval.Float32Evaluator` -- and is the reference the C
-is compared against.  Both have the same interface: ``init()``, ``step(r_m, y_m) -> u_V``,
-``state``, ``n_rejected``.
+step logic (the hostile-input rules of :mod:`studio.codegen.export`: input limit, subnormal
+inputs as zero, rejection of non-finite results, state reset, clamp) on the exported CasADi
+function -- in double with CasADi, in float with
+:class:`studio.codegen.float32_eval.Float32Evaluator` -- and is the reference the C is compared
+against.  Both have the same interface: ``init()``, ``step(r_m, y_m) -> u_V``, ``state``,
+``n_rejected``, ``n_reset``.
 """
 
 from __future__ import annotations
@@ -57,6 +59,8 @@ class CController:
                 ("x", real * max(self.n_state, 1)),
                 ("u_hold_V", real),
                 ("n_rejected", ctypes.c_ulong),
+                ("n_reset", ctypes.c_ulong),
+                ("n_failed_in_row", ctypes.c_uint),
             ]
 
         self._lib = ctypes.CDLL(str(self.library))
@@ -151,8 +155,13 @@ class CController:
 
     @property
     def n_rejected(self) -> int:
-        """Steps rejected since ``init`` for a non-finite input or result."""
+        """Steps rejected since ``init`` for an out-of-range or non-finite input or result."""
         return int(self._state.n_rejected)
+
+    @property
+    def n_reset(self) -> int:
+        """State resets since ``init`` (after ``reset_after`` rejected results in a row)."""
+        return int(self._state.n_reset)
 
 
 class ModelController:
@@ -178,6 +187,7 @@ class ModelController:
             self._cast = f32
             self._x0 = export.state0.astype(np.float32)
             self._u_min, self._u_max = f32(export.u_min_V), f32(export.u_max_V)
+            self._limit, self._tiny = f32(export.input_limit_m), np.finfo(f32).tiny
 
             def evaluate(x, r, y):
                 u, xn = ev(x, r, y, p)
@@ -186,6 +196,7 @@ class ModelController:
             self._cast = float
             self._x0 = export.state0.astype(float)
             self._u_min, self._u_max = export.u_min_V, export.u_max_V
+            self._limit, self._tiny = float(export.input_limit_m), np.finfo(float).tiny
             # CasADi's own evaluation, without per-step conversions (see studio.codegen.buffer)
             ev = BufferedFunction(fun)
             x_in, r_in, y_in = ev.arg("state"), ev.arg("r"), ev.arg("y")
@@ -200,6 +211,7 @@ class ModelController:
                 return float(u_out[0]), xn_out.copy()
 
         self._evaluate = evaluate
+        self._reset_after = int(export.reset_after)
         self._u_safe = self._cast(min(max(0.0, export.u_min_V), export.u_max_V))
         self.init()
 
@@ -208,6 +220,8 @@ class ModelController:
         self._x = self._x0.copy()
         self._u_hold = self._u_safe
         self._n_rejected = 0
+        self._n_reset = 0
+        self._n_failed_in_row = 0
 
     def step(self, r_m: float, y_m: float) -> float:
         """One control period with the C module's rules.
@@ -224,14 +238,23 @@ class ModelController:
         """
         with np.errstate(all="ignore"):  # a huge double becomes inf in float, as in C
             r, y = self._cast(r_m), self._cast(y_m)
-        if not (np.isfinite(r) and np.isfinite(y)):
+        if not (abs(r) <= self._limit and abs(y) <= self._limit):  # False for NaN
             self._n_rejected += 1
             return float(self._u_hold)
+        # subnormal inputs as zeros of their sign
+        r = r * 0 if -self._tiny < r < self._tiny else r
+        y = y * 0 if -self._tiny < y < self._tiny else y
         with np.errstate(all="ignore"):
             u, xn = self._evaluate(self._x, r, y)
         if not (np.isfinite(u) and np.all(np.isfinite(xn))):
             self._n_rejected += 1
+            self._n_failed_in_row += 1
+            if self._n_failed_in_row >= self._reset_after:
+                self._x = self._x0.copy()
+                self._n_failed_in_row = 0
+                self._n_reset += 1
             return float(self._u_hold)
+        self._n_failed_in_row = 0
         self._x = xn
         u = self._u_max if u > self._u_max else (self._u_min if u < self._u_min else u)
         self._u_hold = u
@@ -250,3 +273,8 @@ class ModelController:
     def n_rejected(self) -> int:
         """Steps rejected since ``init``."""
         return self._n_rejected
+
+    @property
+    def n_reset(self) -> int:
+        """State resets since ``init``."""
+        return self._n_reset

@@ -247,7 +247,7 @@ def compare_open_loop(
     agree = output_agreement(u_c, u_ref, export.precision, rel_tol, ulp_tol)
     dx = float(np.max(np.abs(ctl.state - ref.state))) if export.n_state else 0.0
     passed = bool(agree.within_tol and ctl.n_rejected == ref.n_rejected
-                  and np.isfinite(agree.max_abs_du_V))
+                  and ctl.n_reset == ref.n_reset and np.isfinite(agree.max_abs_du_V))
     return Comparison(export.precision, int(r_m.size), u_c, u_ref, agree.max_abs_du_V,
                       agree.max_rel_du, agree.max_ulp, dx, ctl.n_rejected, ref.n_rejected, passed)
 
