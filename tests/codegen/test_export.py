@@ -29,6 +29,12 @@ def test_files_and_interface(exports, prec):
     assert re.search(rf"static const {prec} pi_{prec[0]}_state0\[2\]", c)
     assert "casadi_f0" in c  # the CasADi kernel is embedded
     assert ex.to_dict()["n_param"] == 4
+    # the hostile-input rules: the default fixed input limit, with its reason, and the reset
+    P = f"PI_{prec[0].upper()}"
+    one = "1.0f" if prec == "float" else "1.0"
+    assert f"#define {P}_INPUT_LIMIT_M {one}\n" in h and "no piezo stage travels a metre" in h
+    assert f"#define {P}_RESET_AFTER {ex.reset_after}\n" in h
+    assert ex.to_dict()["input_limit_m"] == 1.0
 
 
 @pytest.mark.parametrize("name", ["pi", "nonlinear", "ss10"])
@@ -94,6 +100,9 @@ def test_sparse_outputs_are_densified(tmp_path):
         ({"state0": [0.0]}, "state0 has 1"),
         ({"p": [np.nan, 1.0, 1.0, 1.0]}, "not finite"),
         ({"p": [1e39, 1.0, 1.0, 1.0], "precision": "float"}, "overflows single"),
+        ({"input_limit_m": 0.0}, "input_limit_m"),
+        ({"input_limit_m": np.inf}, "input_limit_m"),
+        ({"input_limit_m": 1e39, "precision": "float"}, "at most"),
     ],
 )
 def test_bad_arguments_are_one_line_errors(cases, tmp_path, kwargs, match):

@@ -70,17 +70,23 @@ def test_non_finite_inputs_keep_output_within_limits(exports, controllers, input
     assert cmp.u_c_V[k] == cmp.u_c_V[k - 1]
 
 
-@pytest.mark.parametrize("prec, huge_m", [("float", 1e30), ("double", 1e200)])
-def test_overflow_inside_the_kernel_is_rejected(tmp_path, prec, huge_m):
-    # A finite but huge measurement makes e*e overflow to inf in the state update: the step
-    # must be rejected like a non-finite input, and the state must stay finite.
+def _square_case():
     x = ca.SX.sym("state", 1)
     r, y, p = ca.SX.sym("r"), ca.SX.sym("y"), ca.SX.sym("p", 1)
     e = r - y
-    f = ca.Function("sq_step", [x, r, y, p], [ca.fmin(ca.fmax(x[0], -20.0), 100.0),
-                                               x + p[0] * e * e],
-                    ["state", "r", "y", "p"], ["u", "state_next"])
-    ex = export_controller(f, [1e12], [0.5], "sq", tmp_path, prec, U_MIN_V, U_MAX_V)
+    return ca.Function("sq_step", [x, r, y, p], [ca.fmin(ca.fmax(x[0], -20.0), 100.0),
+                                                  x + p[0] * e * e],
+                       ["state", "r", "y", "p"], ["u", "state_next"])
+
+
+@pytest.mark.parametrize("prec, huge_m", [("float", 1e30), ("double", 1e200)])
+def test_overflow_inside_the_kernel_is_rejected(tmp_path, prec, huge_m):
+    # A finite but huge measurement makes e*e overflow to inf in the state update: the step
+    # must be rejected like a non-finite input, and the state must stay finite.  The input limit
+    # is set above the measurement so that the kernel, not the input check, meets it.
+    f = _square_case()
+    ex = export_controller(f, [1e12], [0.5], "sq", tmp_path, prec, U_MIN_V, U_MAX_V,
+                           input_limit_m=10 * huge_m)
     ctl = CController.from_export(ex, tmp_path / "build")
     u0 = ctl.step(1e-6, 0.0)
     x0 = ctl.state
@@ -91,6 +97,45 @@ def test_overflow_inside_the_kernel_is_rejected(tmp_path, prec, huge_m):
     model = ModelController(ex)
     np.testing.assert_array_equal(model.run([1e-6, 0.0], [0.0, huge_m]), [u0, u1])
     assert model.n_rejected == 1
+    # the same measurement beyond the default limit of 1 m is rejected before the kernel
+    ex1 = export_controller(f, [1e12], [0.5], "sq1", tmp_path / "lim", prec, U_MIN_V, U_MAX_V)
+    ctl1 = CController.from_export(ex1, tmp_path / "lim" / "build")
+    assert ctl1.run([1e-6, 0.0, 0.0], [0.0, 1.5, 1.0]).tolist() == [0.5, 0.5, 1.5]
+    assert ctl1.n_rejected == 1 and ctl1.n_reset == 0
+    assert ctl1.state[0] > 1e12 * 0.99  # 1 m is accepted: 1e12 * 1 m^2 added
+
+
+@pytest.mark.parametrize("prec", ["float", "double"])
+def test_state_that_keeps_overflowing_is_reset(tmp_path, prec):
+    # x_next = g x + e with a huge g: the state overflows after a few steps whatever the input;
+    # after RESET_AFTER rejected results in a row it restarts from state0.  The model agrees.
+    x = ca.SX.sym("state", 1)
+    r, y, p = ca.SX.sym("r"), ca.SX.sym("y"), ca.SX.sym("p", 1)
+    f = ca.Function("grow_step", [x, r, y, p], [ca.fmin(ca.fmax(1e6 * x[0], -20.0), 100.0),
+                                                 p[0] * x + (r - y)],
+                    ["state", "r", "y", "p"], ["u", "state_next"])
+    ex = export_controller(f, [1e18], [0.0], "grow", tmp_path, prec, U_MIN_V, U_MAX_V)
+    ctl = CController.from_export(ex, tmp_path / "build")
+    rs = np.full(60, 1e-6)
+    u = ctl.run(rs, np.zeros_like(rs))
+    assert ctl.n_reset > 0 and ctl.n_rejected == ctl.n_reset * ex.reset_after
+    assert np.all(np.isfinite(u)) and np.all((u >= U_MIN_V) & (u <= U_MAX_V))
+    assert np.all(np.isfinite(ctl.state))
+    cmp = compare_open_loop(ex, rs, np.zeros_like(rs), ctl)
+    assert cmp.passed and cmp.n_rejected_c == cmp.n_rejected_ref, cmp.to_dict()
+
+
+@pytest.mark.parametrize("prec", ["float", "double"])
+@pytest.mark.parametrize("name", ["pi", "nonlinear", "ss10"])
+def test_model_follows_the_c_on_hostile_inputs(exports, controllers, inputs, prec, name):
+    # Out-of-range, huge and subnormal samples: the Python model applies the C's rules.
+    r, y = (np.array(a, dtype=float) for a in inputs)
+    hostile = [1.5, -3.0, 1e30, 1e-40, -1e-45, 1e-310, 1.0, -1.0, np.nan]
+    for j, k in enumerate(range(5, r.size, 13)):
+        (r if j % 2 == 0 else y)[k] = hostile[j % len(hostile)]
+    cmp = compare_open_loop(exports[name, prec], r, y, controllers[name, prec])
+    assert cmp.passed, cmp.to_dict()
+    assert cmp.n_rejected_c == cmp.n_rejected_ref > 0
 
 
 def test_comparison_can_fail(controllers, inputs, cases, tmp_path):
