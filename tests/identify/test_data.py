@@ -249,3 +249,41 @@ def test_real_record_loads():
     assert rec.u.min() == pytest.approx(-150.0) and rec.u.max() == pytest.approx(150.0)
     steady = record_slice(rec, 4.0, 10.0)
     assert abs(steady.x_m.max() - steady.x_m.min() - 39.4e-6) < 2e-6  # ~39.4 um p-p
+
+
+# -- resource and physical limits ------------------------------------------------------------
+
+def _record_text(n: int, x_scale: float = 1e-6, u_scale: float = 1.0) -> str:
+    return "t_s,u_V,x_m\n" + "".join(
+        f"{k * 1e-4!r},{u_scale * (k % 7)!r},{x_scale * (k % 5)!r}\n" for k in range(n))
+
+
+def test_a_record_above_the_row_limit_is_refused_while_reading(tmp_path, monkeypatch):
+    import studio.identify.data as data
+    from studio import limits
+
+    assert limits.MAX_RECORD_ROWS < 2_000_000  # a two-million-row record is refused
+    monkeypatch.setattr(data, "MAX_RECORD_ROWS", 50)
+    p = _write(tmp_path, _record_text(51))
+    with pytest.raises(DataError, match=r"line 52 \(data row 51\): more than 50 data rows.*"
+                                        r"MAX_RECORD_ROWS"):
+        load_record(p)
+    assert load_record(_write(tmp_path, _record_text(50), "ok.csv")).t_s.size == 50
+
+
+def test_a_file_above_the_size_limit_is_refused_before_reading(tmp_path, monkeypatch):
+    import studio.identify.data as data
+
+    p = _write(tmp_path, _record_text(200))
+    monkeypatch.setattr(data, "MAX_RECORD_BYTES", p.stat().st_size - 1)
+    with pytest.raises(DataError, match="MAX_RECORD_BYTES"):
+        load_record(p)
+
+
+@pytest.mark.parametrize("x_scale, u_scale, column", [(1.0, 1.0, "x_m"), (1e-6, 1e5, "u_V")])
+def test_unit_mistakes_beyond_the_physical_limits_are_refused(tmp_path, x_scale, u_scale,
+                                                               column):
+    p = _write(tmp_path, _record_text(20, x_scale, u_scale))
+    with pytest.raises(DataError, match=rf"column {column}: .*the studio's limit"):
+        load_record(p)
+    assert load_record(p, check_limits=False).t_s.size == 20
