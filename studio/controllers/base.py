@@ -29,6 +29,8 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
+from studio.controllers.domains import Domain, short_repr
+
 
 @dataclass(frozen=True)
 class ControlContext:
@@ -70,6 +72,9 @@ class Controller(abc.ABC):
     name: str = "controller"
     #: Reference samples of preview the step function needs (see module docstring).
     preview_samples: int = 0
+    #: Structural options a parameters file may record: constructor keyword -> its admissible
+    #: values (:mod:`studio.controllers.domains`).  Objects (``feedforward=``) are never recorded.
+    option_domains: dict = {}
 
     def __init__(self, context: ControlContext, params: dict | None = None):
         self.context = context
@@ -107,6 +112,50 @@ class Controller(abc.ABC):
     def tunable(self) -> dict:
         """Tunable parameters with bounds: name -> (lower, upper).  Default: none."""
         return {}
+
+    def param_domains(self) -> dict:
+        """Admissible values of every parameter: name -> :class:`~studio.controllers.domains.Domain`.
+
+        Default: the sign the tuner assumes from :meth:`tunable` (a positive lower bound:
+        positive; 0: non-negative; see :meth:`Domain.from_bounds`), any finite number for a
+        parameter that is not tuned, and a feedforward's own domains for its ``ff_`` parameters.
+        Subclasses override what they know better.
+        """
+        bounds = self.tunable()
+        out = {k: Domain.from_bounds(bounds.get(k)) for k in self.param_names}
+        ff = getattr(self, "feedforward", None)
+        if isinstance(ff, Controller):
+            out.update({f"ff_{k}": d for k, d in ff.param_domains().items()})
+        return out
+
+    def param_rules(self, values: dict) -> list[tuple[str, str]]:
+        """Rules across parameters, beyond :meth:`param_domains`: ``(name, what is wrong)``.
+
+        ``values`` holds every parameter, each already in its domain.  Default: none.
+        """
+        return []
+
+    def param_problems(self, values: dict) -> list[tuple[str, str]]:
+        """Everything wrong with the parameter values ``values`` (name -> float; all names of
+        :attr:`param_names`): domains first, then the rules (also a feedforward's, on its
+        ``ff_`` parameters).  Empty: admissible.
+
+        Returns
+        -------
+        list of (str, str)
+            ``(parameter name, what is wrong)``.
+        """
+        out = [(k, f"must be {d.describe()}{f' ({d.reason})' if d.reason else ''}, "
+                   f"got {short_repr(values[k])}")
+               for k, d in self.param_domains().items() if not d.contains(values[k])]
+        if out:
+            return out
+        out = list(self.param_rules(values))
+        ff = getattr(self, "feedforward", None)
+        if isinstance(ff, Controller):
+            own = {k: values[f"ff_{k}"] for k in ff.param_names}
+            out += [(f"ff_{k}", msg) for k, msg in ff.param_rules(own)]
+        return out
 
     # -- shared machinery --------------------------------------------------------------------
     @property

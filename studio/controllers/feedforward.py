@@ -36,10 +36,13 @@ to a feedback part) followed by the hysteresis state ``q(t_m)`` of the model dri
 
 from __future__ import annotations
 
+import copy
+
 import casadi as ca
 import numpy as np
 
 from studio.controllers.base import ControlContext, Controller, saturate
+from studio.controllers.domains import FINITE, POSITIVE, Choice, Flag
 from studio.errors import DesignError
 from studio.models.plant import PLANT_PARAM_NAMES, required_force, voltage_for
 
@@ -109,6 +112,7 @@ class FeedForward(Controller):
     """
 
     name = "ff"
+    option_domains = {"hold": Choice(HOLD_SCHEMES), "compensate_delay": Flag()}
 
     def __init__(self, context: ControlContext, params: dict | None = None, hold: str = "average",
                  compensate_delay: bool = True):
@@ -158,6 +162,24 @@ class FeedForward(Controller):
             raise DesignError(f"feedforward: context.plant_params lacks {missing}; "
                               "build the context with studio.simulate.control_context(problem)")
         return {k: float(lp[k]) for k in names}
+
+    def param_domains(self) -> dict:
+        """``M, D, K, T`` positive (as a problem file's plant requires); the hysteresis and
+        creep parameters finite, their own validity rules in :meth:`param_rules`."""
+        return {k: POSITIVE if k in PLANT_PARAM_NAMES else FINITE for k in self.param_names}
+
+    def param_rules(self, values: dict) -> list[tuple[str, str]]:
+        """The inverted hysteresis and creep models' validity rules (``problems()``, the ones a
+        problem file's ``[hysteresis]`` and ``[creep]`` obey) on the values ``values``."""
+        out = []
+        if self.hysteresis is not None:
+            model = copy.copy(self.hysteresis)
+            model.params = {k: float(values[k]) for k in self.hysteresis_param_names}
+            out += model.problems()
+        if self.creep is not None:
+            out += type(self.creep).from_params({k: values[k] for k in self.creep.param_names}) \
+                .problems()
+        return out
 
     @property
     def buffer_length(self) -> int:

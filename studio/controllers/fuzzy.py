@@ -48,6 +48,7 @@ import casadi as ca
 import numpy as np
 
 from studio.controllers.base import ControlContext, Controller, saturate
+from studio.controllers.domains import Choice, Integer
 from studio.errors import DesignError
 
 #: Input set labels in order of their peaks.
@@ -58,6 +59,11 @@ OUTPUT_SETS = ("-ve", "-med ve", "Z", "+med ve", "+ve")
 METHODS = ("cog", "cos", "mom")
 _ALIASES = {"centroid": "cog", "centre_of_gravity": "cog", "center_of_gravity": "cog",
             "centre_of_sums": "cos", "center_of_sums": "cos", "mean_of_maxima": "mom"}
+#: Fuzzy action modes of :class:`FuzzyController`.
+MODES = ("absolute", "incremental")
+#: The finest sampled output universe a parameters file may ask for (``n_grid``; the grid is
+#: unrolled into the step function, one fuzzy evaluation per point).
+MAX_N_GRID = 1001
 
 # Below this total area (V) the centroid is replaced by the fallback; far smaller than any
 # physically meaningful output set, and keeps the division finite for the gradient.
@@ -380,6 +386,9 @@ class FuzzyController(Controller):
     """
 
     name = "fuzzy"
+    option_domains = {"mode": Choice(MODES),
+                      "defuzzify": Choice(METHODS + tuple(_ALIASES), casefold=True),
+                      "n_grid": Integer(2, MAX_N_GRID, allow_none=True)}
 
     def __init__(
         self,
@@ -390,7 +399,7 @@ class FuzzyController(Controller):
         defuzzify: str = "cog",
         n_grid: int | None = None,
     ):
-        if mode not in ("absolute", "incremental"):
+        if mode not in MODES:
             raise DesignError(f"fuzzy: unknown mode '{mode}'; use 'absolute' or 'incremental'")
         method = _ALIASES.get(defuzzify.lower(), defuzzify.lower())
         if method not in METHODS:

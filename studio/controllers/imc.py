@@ -56,11 +56,17 @@ import numpy as np
 
 from studio.controllers.base import ControlContext, Controller, saturate
 from studio.controllers.discrete import df2t_step, polymul, tustin
+from studio.controllers.domains import Choice, Flag, Integer
 from studio.errors import DesignError
 from studio.models.plant import LinearParams
 
 #: Filter shapes (see the module docstring).
 FILTERS = ("lowpass", "slow-pole")
+#: The largest filter order a parameters file may record: the tuner enumerates 2 to 4, and each
+#: order adds a state and a filter section (a file asking for thousands would only hang the build).
+MAX_FILTER_ORDER = 8
+#: a filter order in a parameters file (the minimum per shape is checked by the constructor)
+ORDER = Integer(2, MAX_FILTER_ORDER)
 
 
 def linear_model(context: ControlContext) -> LinearParams:
@@ -276,6 +282,7 @@ class IMC(_ModelBased):
     """
 
     name = "imc"
+    option_domains = {"filter_order": ORDER, "filter": Choice(FILTERS)}
 
     def __init__(self, context: ControlContext, params: dict | None = None, filter_order: int = 2,
                  feedforward: Controller | None = None, filter: str = "lowpass"):
@@ -416,6 +423,9 @@ class IMC2DOF(_ModelBased):
     """
 
     name = "imc2dof-filter"
+    #: ``filter_order`` sets both orders (:func:`studio.controllers.registry.make_controller`)
+    option_domains = {"filter_order": ORDER, "setpoint_order": ORDER, "disturbance_order": ORDER,
+                      "disturbance_filter": Choice(FILTERS)}
 
     def __init__(self, context: ControlContext, params: dict | None = None,
                  setpoint_order: int = 2, disturbance_order: int = 2,
@@ -511,6 +521,7 @@ class ModifiedIMC(_ModelBased):
     """
 
     name = "mimc"
+    option_domains = {"filter_order": ORDER, "double_reference": Flag()}
 
     def __init__(self, context: ControlContext, params: dict | None = None, filter_order: int = 2,
                  double_reference: bool = True):

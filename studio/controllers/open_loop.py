@@ -5,6 +5,7 @@ from __future__ import annotations
 import casadi as ca
 
 from studio.controllers.base import Controller, saturate
+from studio.controllers.domains import POSITIVE
 
 
 class OpenLoopVoltage(Controller):
@@ -35,6 +36,10 @@ class StaticInverse(Controller):
     def default_params(self):
         lp = self.context.plant_params
         return {"K_N_per_m": lp["K_N_per_m"], "T_N_per_V": lp["T_N_per_V"]}
+
+    def param_domains(self):
+        """Both positive, as in a problem file's plant (``T`` divides)."""
+        return {"K_N_per_m": POSITIVE, "T_N_per_V": POSITIVE}
 
     @property
     def n_state(self):

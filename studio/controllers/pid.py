@@ -37,11 +37,14 @@ import casadi as ca
 import numpy as np
 
 from studio.controllers.base import ControlContext, Controller, saturate
+from studio.controllers.domains import NONNEGATIVE, Choice, Domain, Flag
 from studio.controllers.feedforward import FeedForward
 from studio.errors import DesignError
 
 #: PID parameter names (SI units in the names) in the order of the parameter vector.
 PID_PARAM_NAMES = ("kp_V_per_m", "ti_s", "td_s", "tt_s", "n_filter")
+#: where the derivative acts (``derivative_on=``)
+DERIVATIVE_ON = ("measurement", "error")
 
 
 class FeedForwardPID(Controller):
@@ -76,11 +79,13 @@ class FeedForwardPID(Controller):
     """
 
     name = "ff-pid"
+    option_domains = {"with_feedforward": Flag(), "anti_windup": Flag(),
+                      "derivative_on": Choice(DERIVATIVE_ON)}
 
     def __init__(self, context: ControlContext, params: dict | None = None,
                  with_feedforward: bool = True, anti_windup: bool = True,
                  derivative_on: str = "measurement", feedforward: FeedForward | None = None):
-        if derivative_on not in ("measurement", "error"):
+        if derivative_on not in DERIVATIVE_ON:
             raise DesignError(f"{self.name}: derivative_on must be 'measurement' or 'error', "
                               f"got '{derivative_on}'")
         self.with_feedforward = bool(with_feedforward)
@@ -128,6 +133,18 @@ class FeedForwardPID(Controller):
         if self.feedforward is not None:
             b.update({f"ff_{k}": v for k, v in self.feedforward.tunable().items()})
         return b
+
+    def param_domains(self) -> dict:
+        """The tuner's signs (:meth:`Controller.param_domains`: ``kp_V_per_m``, ``ti_s``,
+        ``n_filter`` > 0), except ``td_s >= 0`` (0 is a PI: the filtered derivative is then
+        exactly 0) and ``tt_s > Ts/2`` with anti-windup (the back-calculation gain ``Ts/Tt``
+        reaches 2, unstable, at ``Ts/2``; without anti-windup ``tt_s`` is unused but > 0)."""
+        d = super().param_domains()
+        d["td_s"] = NONNEGATIVE
+        if self.anti_windup:
+            d["tt_s"] = Domain(0.5 * float(self.context.Ts_s),
+                               reason="Ts/tt_s >= 2 makes the back-calculation unstable")
+        return d
 
     # -- state ---------------------------------------------------------------------------
     @property
@@ -188,6 +205,7 @@ class PID(FeedForwardPID):
     """
 
     name = "pid"
+    option_domains = {"anti_windup": Flag(), "derivative_on": Choice(DERIVATIVE_ON)}
 
     def __init__(self, context: ControlContext, params: dict | None = None,
                  anti_windup: bool = True, derivative_on: str = "measurement"):

@@ -1,0 +1,131 @@
+"""Admissible values of controller parameters and structural options, declared beside each class.
+
+A parameters file (``studio tune --out``) is checked against these before a controller is built
+from it (:func:`studio.tune.params_file.load_params`), so a NaN gain, a negative time constant or
+an unknown option is refused with a one-line message instead of simulating to nonsense.
+
+- :class:`Domain`: a parameter's values (always finite; optionally above a lower bound).
+  :meth:`studio.controllers.base.Controller.param_domains` gives one per parameter.
+- :class:`Flag`, :class:`Choice`, :class:`Integer`: a structural option's values; a controller
+  class lists the options a file may record in its ``option_domains``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+
+def short_repr(value, width: int = 40) -> str:
+    """``repr(value)`` cut to ``width`` characters (a hostile file's value may be huge)."""
+    text = repr(value)
+    return text if len(text) <= width else text[:width - 3] + "..."
+
+
+@dataclass(frozen=True)
+class Domain:
+    """Finite numbers, above ``lower`` (strictly unless ``inclusive``).
+
+    Parameters
+    ----------
+    lower : float
+        Lower bound in the parameter's unit (``-inf``: any finite number).
+    inclusive : bool
+        Whether ``lower`` itself is admissible.
+    reason : str
+        Why the bound is there (appended to refusals).
+    """
+
+    lower: float = -math.inf
+    inclusive: bool = False
+    reason: str = ""
+
+    def contains(self, value: float) -> bool:
+        """Whether ``value`` is finite and within the bound."""
+        if not math.isfinite(value):
+            return False
+        return value >= self.lower if self.inclusive else value > self.lower
+
+    def describe(self) -> str:
+        """The domain in words, e.g. ``"a finite number > 0"``."""
+        if self.lower == -math.inf:
+            return "a finite number"
+        return f"a finite number {'>=' if self.inclusive else '>'} {self.lower:g}"
+
+    @classmethod
+    def from_bounds(cls, bounds: tuple[float, float] | None) -> "Domain":
+        """The sign the tuner assumes from its search bounds ``(lower, upper)``.
+
+        A positive lower bound means the tuner optimises the parameter's ``log10``
+        (:class:`studio.tune.objective.Scaling`): the parameter is positive.  A lower bound of 0
+        means non-negative.  The bounds themselves are a search range, not a validity range, so
+        only their sign is kept.  No bounds (not tuned): any finite number.
+        """
+        if bounds is None:
+            return FINITE
+        lower = float(bounds[0])
+        if lower > 0:
+            return POSITIVE
+        if lower == 0:
+            return NONNEGATIVE
+        return FINITE
+
+
+#: any finite number
+FINITE = Domain()
+#: finite and > 0 (gains, time constants, masses, ...)
+POSITIVE = Domain(0.0)
+#: finite and >= 0
+NONNEGATIVE = Domain(0.0, inclusive=True)
+
+
+@dataclass(frozen=True)
+class Flag:
+    """A boolean option (JSON ``true``/``false``)."""
+
+    def problem(self, value) -> str | None:
+        """What is wrong with ``value`` (None: admissible)."""
+        return None if isinstance(value, bool) else f"expected true or false, got {short_repr(value)}"
+
+
+@dataclass(frozen=True)
+class Choice:
+    """One of a few strings.
+
+    Parameters
+    ----------
+    choices : tuple of str
+        The admissible values.
+    casefold : bool
+        Compare case-insensitively (the constructor lower-cases the value itself).
+    """
+
+    choices: tuple
+    casefold: bool = False
+
+    def problem(self, value) -> str | None:
+        """What is wrong with ``value`` (None: admissible)."""
+        if isinstance(value, str):
+            v = value.lower() if self.casefold else value
+            if v in self.choices:
+                return None
+        return f"expected one of {list(self.choices)}, got {short_repr(value)}"
+
+
+@dataclass(frozen=True)
+class Integer:
+    """An integer (not a float, not a bool) in ``[lower, upper]``, or null if ``allow_none``."""
+
+    lower: int
+    upper: int
+    allow_none: bool = False
+
+    def problem(self, value) -> str | None:
+        """What is wrong with ``value`` (None: admissible)."""
+        if value is None and self.allow_none:
+            return None
+        if isinstance(value, int) and not isinstance(value, bool) \
+                and self.lower <= value <= self.upper:
+            return None
+        null = " or null" if self.allow_none else ""
+        return f"expected an integer from {self.lower} to {self.upper}{null}, got {short_repr(value)}"
