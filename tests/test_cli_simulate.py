@@ -362,11 +362,15 @@ def test_simulate_controller_writes_closed_loop_columns(tmp_path, capsys):
     from studio.cli import main
     from studio.tune.params_file import FORMAT
 
+    from studio.problem import load_problem
+
+    problem = str(Path(__file__).resolve().parents[1] / "problems" / "tiny.toml")
     params = tmp_path / "imc.json"
     params.write_text(json.dumps({"format": FORMAT, "controller": "imc",
-                                  "options": {"filter_order": 2}, "params": {"lambda_s": 5e-4}}))
+                                  "options": {"filter_order": 2}, "params": {"lambda_s": 5e-4},
+                                  "problem": "tiny",
+                                  "problem_sha256": load_problem(problem).sha256}))
     out = tmp_path / "loop.csv"
-    problem = str(Path(__file__).resolve().parents[1] / "problems" / "tiny.toml")
     rc = main(["simulate", "--problem", problem, "--controller", "imc", "--params", str(params),
                "--out", str(out), "--json"])
     assert rc == 0

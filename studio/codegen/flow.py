@@ -213,7 +213,7 @@ def codegen(problem, controller_name: str, params=None, options: dict | None = N
             prefix: str | None = None, *, filter_order: int | None = None,
             sil_horizon_s: float | None = None, check_loop_horizon_s: float | None = None,
             compilers: list[str] | None = None, callgrind_steps: int = CALLGRIND_STEPS,
-            progress=None) -> CodegenResult:
+            progress=None, any_problem: bool = False) -> CodegenResult:
     """Export a controller designed for a problem to C and, optionally, verify it.
 
     Parameters
@@ -224,8 +224,9 @@ def codegen(problem, controller_name: str, params=None, options: dict | None = N
         ``ff``, ``ff-pid``, ``pid``, ``imc``, ``imc2dof``, ``mimc`` or ``fuzzy``.
     params : dict or str or os.PathLike, optional
         Parameter overrides (names with units, e.g. ``{"lambda_s": 1e-3}``), or a parameters file
-        written by ``studio tune --out`` (its options are used too).  Default: the controller's
-        defaults for the problem.
+        written by ``studio tune --out`` (its options are used too; validated by
+        :func:`studio.tune.params_file.load_params`).  Default: the controller's defaults for the
+        problem.
     options : dict, optional
         Structural options of the controller (e.g. ``{"filter_order": 3}``).
     precision : {"float", "double"}
@@ -252,6 +253,8 @@ def codegen(problem, controller_name: str, params=None, options: dict | None = N
         Recorded SIL samples (from the start) the instruction count runs over.
     progress : callable, optional
         ``progress(message)`` before each stage.
+    any_problem : bool
+        Accept a parameters file tuned for another problem (or an edited problem file).
 
     Returns
     -------
@@ -277,7 +280,7 @@ def codegen(problem, controller_name: str, params=None, options: dict | None = N
     if isinstance(params, (str, os.PathLike)):
         from studio.tune.params_file import load_params
 
-        doc = load_params(params, controller_name)
+        doc = load_params(params, controller_name, problem, any_problem)
         params = doc["params"]
         options = {**doc["options"], **(options or {})}
     options = controller_options(controller_name, filter_order, options)

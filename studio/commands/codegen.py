@@ -30,6 +30,9 @@ def add_parser(sub):
     p.add_argument("--params", default=None, metavar="FILE",
                    help="tuned parameters (JSON from 'studio tune --out'); default: the "
                         "controller's defaults for the problem")
+    p.add_argument("--any-problem", action="store_true",
+                   help="use a --params file tuned for another problem (or for an edited problem "
+                        "file): refused by default; --force does not imply it")
     p.add_argument("--filter-order", type=int, default=None, metavar="N",
                    help="IMC filter order (imc, imc2dof, mimc); default 2 or the parameters "
                         "file's")
@@ -78,7 +81,7 @@ def run(args) -> int:
     res = codegen(problem, args.controller, params=args.params, precision=args.precision,
                   out_dir=args.out, verify=args.verify, force=args.force, prefix=args.prefix,
                   filter_order=args.filter_order, sil_horizon_s=args.sil_horizon_s,
-                  progress=progress)
+                  progress=progress, any_problem=args.any_problem)
     d = res.to_dict()  # paths relative to the output directory
     if args.json:
         emit_json({"out_dir": str(res.out_dir), **d})

@@ -15,6 +15,9 @@ def add_parser(sub):
     add_problem(p)
     p.add_argument("--params-dir", default=None, metavar="DIR",
                    help="load <controller>.json parameter files from DIR instead of tuning")
+    p.add_argument("--any-problem", action="store_true",
+                   help="use --params-dir files tuned for another problem (or for an edited "
+                        "problem file): refused by default")
     p.add_argument("--controllers", default=None,
                    help="comma-separated subset (default ff,ff-pid,imc,imc2dof,mimc,fuzzy)")
     p.add_argument("--optimizer", choices=["gradient", "pso"], default="gradient")
@@ -41,7 +44,7 @@ def run(args) -> int:
             print(f"[{i + 1}/{n}] {name} ...", file=sys.stderr, flush=True)
 
     comp = compare(problem, names, params_dir=args.params_dir, optimizer=args.optimizer,
-                   progress=progress)
+                   progress=progress, any_problem=args.any_problem)
     if args.json:
         d = comp.to_dict()
         emit_json({"problem": problem.name, "amplitude_m": d["amplitude_m"], "rows": d["rows"]})

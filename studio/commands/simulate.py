@@ -260,7 +260,7 @@ def _controller_from_args(problem, args):
 
     params, options = None, {}
     if args.params:
-        doc = load_params(args.params, args.controller)
+        doc = load_params(args.params, args.controller, problem, args.any_problem)
         params, options = doc["params"], dict(doc["options"])
         if args.filter_order is not None:
             raise StudioError("--filter-order comes from the parameters file; drop one of them")
@@ -286,6 +286,9 @@ def add_parser(sub):
     p.add_argument("--params", default=None, metavar="FILE",
                    help="tuned parameters (JSON from 'studio tune --out'); default: the "
                         "controller's defaults")
+    p.add_argument("--any-problem", action="store_true",
+                   help="use a --params file tuned for another problem (or for an edited problem "
+                        "file): refused by default; --force does not imply it")
     p.add_argument("--filter-order", type=int, default=None, metavar="N",
                    help="IMC filter order (without --params)")
     p.add_argument("--scenarios", action="store_true",

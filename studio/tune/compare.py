@@ -67,8 +67,11 @@ class Comparison:
 
 
 def compare(problem, controllers=None, params_dir=None, optimizer="gradient", objective="worst",
-            executor=None, progress=None, filter_order=None) -> Comparison:
+            executor=None, progress=None, filter_order=None, any_problem=False) -> Comparison:
     """Tune (or load from ``params_dir/<name>.json`` and re-evaluate) every controller.
+
+    A loaded file is validated by :func:`studio.tune.params_file.load_params` (for another
+    problem only with ``any_problem``).
 
     ``progress(name, i, n)`` is called before each controller.  The IMC family uses the
     structural choices of :data:`DESIGNS` unless ``filter_order`` is given.
@@ -91,7 +94,7 @@ def compare(problem, controllers=None, params_dir=None, optimizer="gradient", ob
             design = {"filter_order": filter_order}
         path = Path(params_dir) / f"{name}.json" if params_dir else None
         if path is not None and path.is_file():
-            doc = load_params(path, name)
+            doc = load_params(path, name, problem, any_problem)
             ctrl = build_controller(problem, name, doc["params"], **doc["options"])
             ev = evaluate(problem, ctrl, problem.scenarios(), executor)
             rms = ev["rms_m"]

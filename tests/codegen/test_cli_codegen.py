@@ -30,8 +30,11 @@ def _one_line_error(code, err, *fragments):
 
 
 def _params_file(path: Path, controller="imc", options=None, params=None, **extra) -> Path:
+    from studio.problem import load_problem
+
     doc = {"format": FORMAT, "controller": controller, "options": options or {},
-           "params": params or {}, "problem": "thesis", "problem_sha256": "", "result": {}}
+           "params": params or {}, "problem": "thesis",
+           "problem_sha256": load_problem(THESIS).sha256, "result": {}}
     doc.update(extra)
     path.write_text(json.dumps(doc))
     return path
