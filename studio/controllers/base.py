@@ -114,7 +114,7 @@ class Controller(abc.ABC):
         return {}
 
     def param_domains(self) -> dict:
-        """Admissible values of every parameter: name -> :class:`~studio.controllers.domains.Domain`.
+        """Admissible values of every parameter: name -> :class:`.domains.Domain`.
 
         Default: the sign the tuner assumes from :meth:`tunable` (a positive lower bound:
         positive; 0: non-negative; see :meth:`Domain.from_bounds`), any finite number for a

@@ -85,7 +85,9 @@ class Flag:
 
     def problem(self, value) -> str | None:
         """What is wrong with ``value`` (None: admissible)."""
-        return None if isinstance(value, bool) else f"expected true or false, got {short_repr(value)}"
+        if isinstance(value, bool):
+            return None
+        return f"expected true or false, got {short_repr(value)}"
 
 
 @dataclass(frozen=True)
@@ -128,4 +130,5 @@ class Integer:
                 and self.lower <= value <= self.upper:
             return None
         null = " or null" if self.allow_none else ""
-        return f"expected an integer from {self.lower} to {self.upper}{null}, got {short_repr(value)}"
+        return (f"expected an integer from {self.lower} to {self.upper}{null}, "
+                f"got {short_repr(value)}")

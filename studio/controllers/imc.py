@@ -63,7 +63,7 @@ from studio.models.plant import LinearParams
 #: Filter shapes (see the module docstring).
 FILTERS = ("lowpass", "slow-pole")
 #: The largest filter order a parameters file may record: the tuner enumerates 2 to 4, and each
-#: order adds a state and a filter section (a file asking for thousands would only hang the build).
+#: order adds a state and a filter section (a file asking for thousands would hang the build).
 MAX_FILTER_ORDER = 8
 #: a filter order in a parameters file (the minimum per shape is checked by the constructor)
 ORDER = Integer(2, MAX_FILTER_ORDER)

@@ -119,8 +119,9 @@ def _read_json(path: Path):
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:
-        raise StudioError(f"not UTF-8 text (byte 0x{raw[exc.start]:02x} at offset {exc.start}); a "
-                          f"parameters file is UTF-8 JSON: {RETUNE_HINT}", where=str(path)) from None
+        raise StudioError(f"not UTF-8 text (byte 0x{raw[exc.start]:02x} at offset {exc.start}); "
+                          f"a parameters file is UTF-8 JSON: {RETUNE_HINT}", where=str(path)) \
+            from None
     try:
         return json.loads(text, object_pairs_hook=_no_duplicates)
     except json.JSONDecodeError as exc:

@@ -49,7 +49,7 @@ def default_doc(problem, name: str, **options) -> dict:
 
 
 def write(path: Path, doc) -> Path:
-    """``doc`` as JSON (NaN and Infinity written as Python's json does), or bytes / text as is."""
+    """``doc`` as JSON (NaN and Infinity as Python's json writes them), or bytes / text as is."""
     if isinstance(doc, bytes):
         path.write_bytes(doc)
     else:
@@ -59,8 +59,10 @@ def write(path: Path, doc) -> Path:
 
 def refused(path, controller, problem, *fragments, **kw) -> str:
     """Load ``path``; assert a one-line StudioError naming the file and ``fragments``."""
+    if problem is not None:
+        kw["problem"] = problem
     with pytest.raises(StudioError) as err:
-        load_params(path, controller, problem, **kw)
+        load_params(path, controller, **kw)
     msg = str(err.value)
     assert "\n" not in msg and str(path) in msg, msg
     for f in fragments:
@@ -95,7 +97,8 @@ def test_tuned_file_simulates_as_before(tmp_path, tiny, tuned, capsys):
 @pytest.mark.parametrize("name, options", [
     ("ff", {}), ("ff-pid", {"anti_windup": False}), ("pid", {"derivative_on": "error"}),
     ("imc", {"filter_order": 3, "filter": "slow-pole"}), ("imc2dof", {"filter_order": 2}),
-    ("mimc", {"filter_order": 4, "double_reference": False}), ("imc2dof-filter", {"filter_order": 2}),
+    ("mimc", {"filter_order": 4, "double_reference": False}),
+    ("imc2dof-filter", {"filter_order": 2}),
     ("fuzzy", {"mode": "incremental", "defuzzify": "COG", "n_grid": 25}), ("static-inverse", {}),
     ("open-loop", {}),
 ])
@@ -161,7 +164,7 @@ def test_nan_refused_without_a_problem(tmp_path, tiny):
     (lambda d: d["params"].update({"a\nb": 1.0}), "params.'a\\nb': unknown parameter"),
     (lambda d: d["options"].update(zzz=1), "options.zzz: unknown option"),
     (lambda d: d["options"].update(feedforward=None), "options.feedforward: unknown option"),
-    (lambda d: d["options"].update(anti_windup=1), "options.anti_windup: expected true or false"),
+    (lambda d: d["options"].update(anti_windup=1), "options.anti_windup: expected true"),
     (lambda d: d["options"].update(derivative_on="both"), "options.derivative_on: expected one"),
     (lambda d: d.update(zzz=1), "p.json: zzz: unknown key"),
     (lambda d: d.update(params=[1.0]), "params: missing or malformed"),
@@ -224,8 +227,8 @@ def test_domains_of_other_controllers(tmp_path, tiny, name, key, value, fragment
     (b"[]", "format"),
     (b'"piezo"', "format"),
 ])
-def test_bad_files_refused(tmp_path, tiny, content, fragment):
-    refused(write(tmp_path / "p.json", content), "ff-pid", tiny, fragment)
+def test_bad_files_refused(tmp_path, content, fragment):
+    refused(write(tmp_path / "p.json", content), "ff-pid", None, fragment)
 
 
 def test_directory_and_missing_file(tmp_path, tiny):
@@ -283,7 +286,7 @@ def test_option_domains_are_constructor_keywords():
 
 # -- the command line -------------------------------------------------------------------------
 def _one_line_exit_2(capsys, argv, *fragments):
-    """``main(argv)`` exits 2 with one error line (besides compare's "[i/n] name ..." progress)."""
+    """``main(argv)`` exits 2 with one error line (besides compare's "[i/n] name" progress)."""
     code = main(argv)
     err = capsys.readouterr().err
     assert code == 2, err
