@@ -281,6 +281,11 @@ def _controller_from_args(problem, args):
         if args.filter_order is not None:
             raise StudioError("--filter-order comes from the parameters file; drop one of them")
     if args.filter_order is not None:
+        from studio.controllers.registry import FILTER_ORDER
+
+        if args.controller not in FILTER_ORDER:
+            raise StudioError(f"controller {args.controller!r} has no filter order; it is an "
+                              f"option of {', '.join(FILTER_ORDER)}", where="--filter-order")
         options["filter_order"] = args.filter_order
     return build_controller(problem, args.controller, params, **options)
 
