@@ -30,6 +30,9 @@ source; :class:`studio.codegen.sil.ModelController` follows the same ones):
 - ``n_rejected`` counts rejected steps, ``n_reset`` the resets.
 
 An accepted step computes exactly what it computed before these checks existed.
+
+The module is long because it is the one place that fills the C templates: every substitution
+(parameters, state, limits, the hostile-input rules above) is made and documented here.
 """
 
 from __future__ import annotations
