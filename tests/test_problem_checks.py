@@ -196,3 +196,35 @@ def test_random_mutations_never_crash_and_never_pass_unsafe(tiny, data):
         assert "\n" not in str(exc) and str(exc)
         return
     _assert_safe(problem)
+
+
+def _numeric_keys(data: dict) -> list[str]:
+    return [f"{k}.{kk}" for k, v in data.items() if isinstance(v, dict)
+            for kk, vv in v.items() if isinstance(vv, float) and vv != 0.0]
+
+
+@settings(max_examples=5, deadline=None, suppress_health_check=[HealthCheck.too_slow,
+                                                                 HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_a_run_of_a_scaled_problem_is_finite_or_refused(tiny, tmp_path, capsys, data):
+    """Through the command line: odd but well-typed values (each scaled by 1e-3..1e3) give exit 0
+    with finite numbers, or exit 2 with one line; never a traceback or a NaN result."""
+    import json
+
+    from tests.test_problem import dump_toml
+
+    d = copy.deepcopy(tiny)
+    for key in data.draw(st.lists(st.sampled_from(_numeric_keys(tiny)), min_size=1, max_size=3,
+                                  unique=True)):
+        *parents, last = key.split(".")
+        d[parents[0]][last] *= data.draw(st.sampled_from([1e-3, 0.1, 0.5, 2.0, 10.0, 1e3]))
+    p = tmp_path / "scaled.toml"
+    p.write_text(dump_toml(d))
+    code = main(["simulate", "-p", str(p), "--controller", "ff", "--json"])
+    out, err = capsys.readouterr()
+    if code == 0:
+        summary = json.loads(out)
+        for key in ("rms_m", "pp_m", "u_min_V", "u_max_V", "x_min_m", "x_max_m"):
+            assert summary[key] is not None and math.isfinite(summary[key]), (key, summary)
+    else:
+        assert code == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
