@@ -15,7 +15,9 @@ import pkgutil
 import sys
 
 from studio import __version__
+from studio import outputs
 from studio.errors import StudioError
+from studio.interrupts import exit_code, signals_as_exceptions
 from studio.outputs import json_safe
 
 #: order in which commands are listed in ``studio --help`` (the design flow); others follow
@@ -52,14 +54,25 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    first_write = len(outputs.WRITTEN)
     try:
-        return int(args.func(args) or 0)
+        with signals_as_exceptions():
+            return int(args.func(args) or 0)
     except StudioError as err:
         print(f"studio {args.command}: error: {err}", file=sys.stderr)
         return err.exit_code
-    except KeyboardInterrupt:
-        print(f"studio {args.command}: interrupted; nothing was written", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        print(f"studio {args.command}: {interrupted_message(outputs.WRITTEN[first_write:])}",
+              file=sys.stderr)
+        return exit_code(exc)
+
+
+def interrupted_message(written) -> str:
+    """What a stopped command says: nothing written (the previous outputs are intact), or
+    which outputs were already complete when the stop came."""
+    if not written:
+        return "interrupted; nothing was written"
+    return "interrupted after writing " + ", ".join(str(p) for p in written)
 
 
 if __name__ == "__main__":  # pragma: no cover

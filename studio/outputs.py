@@ -53,6 +53,11 @@ from pathlib import Path
 import numpy as np
 
 from studio.errors import StudioError
+from studio.interrupts import deferring_signals, signals_deferred
+
+#: every output moved into place by this process, in order (the command line says which ones
+#: were complete when a stop came)
+WRITTEN: list[Path] = []
 
 __all__ = ["check_out_file", "atomic_file", "write_text", "write_bytes", "StagedDirectory",
            "check_target", "json_safe", "private_tempdir", "csv_text", "write_csv", "read_csv",
@@ -129,9 +134,13 @@ def atomic_file(path, force: bool = False, suffix: str = ""):
     fd, tmp_name = tempfile.mkstemp(dir=parent, prefix=f".{path.name}.", suffix=f".tmp{suffix}")
     os.close(fd)
     tmp = Path(tmp_name)
+    held = None
     try:
         _umask_mode(tmp)
         yield tmp
+        # a stop now waits until the file is in place (or not) and the temporary one is gone
+        held = signals_deferred()
+        held.__enter__()
         with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
         if force:
@@ -147,8 +156,11 @@ def atomic_file(path, force: bool = False, suffix: str = ""):
                 # a file system without hard links: the check and the rename are two steps
                 check_out_file(path, False)
                 os.replace(tmp, path)
+        WRITTEN.append(path)
     finally:
         tmp.unlink(missing_ok=True)
+        if held is not None:
+            held.__exit__(None, None, None)
 
 
 def write_bytes(path, data: bytes, force: bool = False) -> Path:
@@ -228,6 +240,7 @@ class StagedDirectory:
         _umask_mode(self.path, directory=True)
         return self
 
+    @deferring_signals  # a stop cannot leave the old report renamed aside and the new one out
     def publish(self) -> Path:
         """Move the staged directory onto the target (see the module docstring)."""
         check_target(self.target, self.force, self.what, self.allow_empty)
@@ -242,6 +255,7 @@ class StagedDirectory:
                 os.replace(aside, self.target)
             raise
         self.published = True
+        WRITTEN.append(self.target)
         if aside is not None:
             if aside.is_dir() and not aside.is_symlink():
                 shutil.rmtree(aside, ignore_errors=True)

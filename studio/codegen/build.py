@@ -25,6 +25,7 @@ import numpy as np
 
 from studio.codegen.errors import BuildError
 from studio.codegen.export import ExportResult
+from studio.interrupts import STOP_SIGNALS, raise_if_signalled
 
 #: Warnings that make any build of the module fail.
 STRICT_FLAGS: tuple[str, ...] = (
@@ -291,6 +292,8 @@ def run_compiler(command: list[str], name: str, cwd: Path | None = None) -> Comp
         Exit status and diagnostics (no exception on failure).
     """
     proc = subprocess.run(command, cwd=cwd, capture_output=True, text=True, timeout=_TIMEOUT_S)
+    # a compiler stopped by Ctrl-C or SIGTERM is a stop request, not a diagnostic to record
+    raise_if_signalled(proc.returncode, only=STOP_SIGNALS)
     return CompileRecord(name, tuple(command), proc.returncode, proc.stderr)
 
 
@@ -475,6 +478,8 @@ def run_harness(
     with open(input_file) as fin:
         proc = subprocess.run([str(executable)], stdin=fin, capture_output=True, text=True,
                               env=full_env, timeout=_TIMEOUT_S)
+    # only the stop signals: a sanitizer's abort is a result of the check
+    raise_if_signalled(proc.returncode, only=STOP_SIGNALS)
     if check and proc.returncode != 0:
         raise BuildError(f"harness {Path(executable).name} exited with {proc.returncode}: "
                          f"{proc.stderr.strip().splitlines()[:1]}")

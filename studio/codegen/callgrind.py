@@ -24,6 +24,7 @@ from studio.codegen.build import build_directory, build_harness, pair_inputs, wr
 from studio.codegen.errors import BuildError
 from studio.codegen.export import ExportResult
 from studio.codegen.verify import default_inputs
+from studio.interrupts import STOP_SIGNALS, raise_if_signalled
 
 
 @dataclass(frozen=True)
@@ -112,6 +113,7 @@ def instructions_per_step(
            "--collect-atstart=no", f"--toggle-collect={func}", str(exe)]
     with open(inputs) as fin:
         proc = subprocess.run(cmd, stdin=fin, capture_output=True, text=True, timeout=300)
+    raise_if_signalled(proc.returncode, only=STOP_SIGNALS)  # a stop, not a failed measurement
     if proc.returncode != 0:
         raise BuildError(f"callgrind run failed ({proc.returncode}): "
                          f"{proc.stderr.strip().splitlines()[-1:]}")

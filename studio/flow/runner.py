@@ -5,30 +5,18 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import signal
 import sys
 import tempfile
-import threading
 import time
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
 from studio.flow.display import Display
+# the command line's policy, re-exported for the flow (see studio.interrupts)
+from studio.interrupts import Interrupted, signals_as_exceptions
 from studio.outputs import json_safe
 
 __all__ = ["Interrupted", "StageContext", "Runner", "signals_as_exceptions", "say_unfinished"]
-
-
-class Interrupted(KeyboardInterrupt):
-    """A termination signal (SIGTERM, SIGHUP) received while the flow ran.
-
-    A :class:`KeyboardInterrupt` so that the command line reports it like Ctrl-C (exit 130).
-    """
-
-    def __init__(self, signum: int):
-        self.signum = signum
-        super().__init__(f"received {signal.Signals(signum).name}")
 
 
 @dataclass
@@ -97,27 +85,6 @@ class Runner:
         self.display.finish(name, cached, wall)
         self.current = None
         return result, key
-
-
-@contextmanager
-def signals_as_exceptions():
-    """SIGTERM and SIGHUP raise :class:`Interrupted` (main thread only), so the cleanup runs."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum, frame):
-        raise Interrupted(signum)
-
-    old = {}
-    for sig in (signal.SIGTERM, getattr(signal, "SIGHUP", None)):
-        if sig is not None:
-            old[sig] = signal.signal(sig, handler)
-    try:
-        yield
-    finally:
-        for sig, h in old.items():
-            signal.signal(sig, h)
 
 
 def isatty(stream) -> bool:

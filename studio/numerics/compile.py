@@ -28,6 +28,7 @@ from pathlib import Path
 import casadi as ca
 
 from studio.errors import StudioError
+from studio.interrupts import raise_if_signalled
 
 __all__ = ["cache_root", "compiler", "compile_function", "threads", "CompileError",
            "DEFAULT_FLAGS"]
@@ -109,7 +110,9 @@ def compile_function(fn: ca.Function, jit="auto", flags=DEFAULT_FLAGS) -> ca.Fun
     CompileError
         With ``jit=True``: no compiler, or it failed (the message carries its first error line).
     KeyboardInterrupt
-        Ctrl-C during compilation is never taken for a failed compile.
+        Ctrl-C during compilation, or a compiler killed by a signal, is never taken for a failed
+        compile (:func:`studio.interrupts.raise_if_signalled`); with ``jit="auto"`` it would
+        otherwise fall back to the interpreter and carry on.
     """
     if jit is False:
         return fn
@@ -137,6 +140,9 @@ def compile_function(fn: ca.Function, jit="auto", flags=DEFAULT_FLAGS) -> ca.Fun
             cmd = [cc, *flags, "-shared", "-fPIC", "-o", str(tmp_lib), str(src_path), "-lm"]
             try:
                 proc = subprocess.run(cmd, capture_output=True, text=True)
+                # the compiler shares the terminal's process group: a Ctrl-C kills it too, and
+                # that is a stop, not a failed compile to fall back from
+                raise_if_signalled(proc.returncode)
                 message = (proc.stderr.strip().splitlines() or ["(no message)"])[0]
                 failed = proc.returncode != 0
             except OSError as exc:  # the compiler could not be started
