@@ -39,7 +39,8 @@ import numpy as np
 
 from studio.controllers.base import ControlContext, Controller
 from studio.numerics.compile import CompileError, compile_function
-from studio.numerics.horizon import compiled_horizon, horizon, map_scenarios
+from studio.numerics.horizon import (chunked_horizon, horizon, map_scenarios, run_segmented,
+                                     segment_steps, unrolled)
 
 
 @dataclass(frozen=True)
@@ -278,21 +279,37 @@ class ClosedLoop:
                                  ["w", "r", "noise", "dither", "p_plant", "p_ctrl"], ["w_next", "out"])
         return self._step
 
-    def horizon_function(self, n_samples: int) -> ca.Function:
-        """``loop(w0, r[1xN], noise[1xN], dither[2xN], p_plant, p_ctrl) -> (w[.xN], out[4xN])``."""
-        if n_samples not in self._horizon:
-            f = self._jit_horizon(n_samples) if self.jit else None
-            self._horizon[n_samples] = f if f is not None else horizon(self.step_function(),
-                                                                       n_samples)
-        return self._horizon[n_samples]
+    def horizon_function(self, n_samples: int, whole: int | None = None) -> ca.Function:
+        """``loop(w0, r[1xN], noise[1xN], dither[2xN], p_plant, p_ctrl) -> (w[.xN], out[4xN])``.
 
-    def _jit_horizon(self, n_samples: int):
+        ``whole``: the horizon this one is a segment of (default ``n_samples``); a compiled
+        segment is made of the chunks of the whole horizon, so that its numbers are those of
+        the whole (see :meth:`run`).
+        """
+        whole = n_samples if whole is None else whole
+        key = (n_samples, whole)
+        if key not in self._horizon:
+            f = self._jit_horizon(n_samples, whole) if self.jit else None
+            self._horizon[key] = f if f is not None else horizon(self.step_function(), n_samples)
+        return self._horizon[key]
+
+    def _chunk_steps(self, whole: int) -> int:
+        """Steps of the compiled chunk of a horizon of ``whole`` steps (1: not compiled)."""
+        return max(1, min(self.jit_chunk, int(whole))) if self.jit else 1
+
+    def _jit_horizon(self, n_samples: int, whole: int):
         """The compiled horizon function, or None (and :attr:`jit_error` set) if compiling fails."""
+        if self.jit_error is not None:  # failed once: do not pay for the compiler again
+            return None
+        L = self._chunk_steps(whole)
         try:
-            return compiled_horizon(self.step_function(), n_samples, self.jit_chunk, flags=("-O1",))
+            # the chunk of compiled_horizon (same name, so the same cached library)
+            chunk = compile_function(unrolled(self.step_function(), L, name="loop_chunk"),
+                                     jit=True, flags=("-O1",))
         except CompileError as exc:  # no compiler, or it failed: the interpreter still works
             self.jit_error = str(exc)
             return None
+        return chunked_horizon(chunk, self.step_function(), n_samples)
 
     def initial_state(self) -> np.ndarray:
         w0 = np.zeros(self.n_state)
@@ -300,26 +317,39 @@ class ClosedLoop:
         w0[nz:nz + self.controller.n_state] = self.controller.init()
         return w0
 
-    def scenario_function(self, n_samples: int, n_scenarios: int):
+    def scenario_function(self, n_samples: int, n_scenarios: int, whole: int | None = None):
         """The horizon function mapped over scenarios (in parallel threads): ``p_plant`` is
         ``(n_par, n_scenarios)``; ``r``, ``noise``, ``dither`` and ``p_ctrl`` are shared."""
-        return map_scenarios(self.horizon_function(n_samples), n_scenarios)
+        f = self.horizon_function(n_samples, whole)
+        return f if n_scenarios == 1 else map_scenarios(f, n_scenarios)
 
     def run(self, r_ctrl_m, noise_m, dither, p_plant: np.ndarray, p_ctrl: np.ndarray):
         """Numerical run; ``p_plant`` ``(n_par,)`` or ``(n_par, S)``.  Returns ``(w, out)`` arrays
-        of shape ``(S, ., N)``."""
+        of shape ``(S, ., N)``.
+
+        The horizon is evaluated in segments (:func:`~studio.numerics.horizon.run_segmented`) of
+        whole compiled chunks, so that Ctrl-C is seen within about a second; the numbers are
+        those of one call.
+        """
         n = len(r_ctrl_m)
         pp = np.atleast_2d(np.asarray(p_plant, float).T).T
         if pp.ndim == 1:
             pp = pp[:, None]
         S = pp.shape[1]
-        f = self.horizon_function(n) if S == 1 else self.scenario_function(n, S)
         args = [self.initial_state(), np.asarray(r_ctrl_m)[None, :], np.asarray(noise_m)[None, :],
                 np.asarray(dither), pp, np.asarray(p_ctrl, float)]
         if S > 1:
             args = [np.tile(args[0][:, None], (1, S)), np.tile(args[1], (1, S)),
                     np.tile(args[2], (1, S)), np.tile(args[3], (1, S)), pp, args[5]]
-        w, out = f(*args)
+        mapped = {}
+
+        def make(L):
+            if L not in mapped:
+                mapped[L] = self.scenario_function(L, S, whole=n)
+            return mapped[L]
+
+        seg = segment_steps(n, self.step_function().n_instructions() * S, self._chunk_steps(n))
+        w, out = run_segmented(make, n, seg, args, (1, 2, 3), S)
         w = np.array(w).reshape(self.n_state, S, n).transpose(1, 0, 2)
         # mapaccum returns the state after each step; row k must hold the state at t_k
         w0 = np.broadcast_to(self.initial_state()[None, :, None], (S, self.n_state, 1))
@@ -369,9 +399,19 @@ def replay(plant, Ts_s: float, u_V: np.ndarray, p_plant: np.ndarray, substeps: i
     z_end = acc(zj_m, ca.repmat(um, 1, int(substeps)), pm)[:, -1]
     step = compile_function(ca.Function("replay_step", [wm, um, pm],
                                         [ca.vertcat(z_end, um), pos]))
-    h = map_scenarios(horizon(step, n, per_step=(1,), name="replay"), S)
+    mapped = {}
+
+    def make(L):
+        if L not in mapped:
+            mapped[L] = map_scenarios(horizon(step, L, per_step=(1,), name="replay"), S)
+        return mapped[L]
+
+    # segments of about a second of work, so that Ctrl-C is seen (the same numbers as one call)
+    work = (inner.n_instructions() * int(substeps) + jump.n_instructions()) * S
     # a mapped horizon takes the scenarios' per-step inputs side by side: (1, S * n)
-    _, x = h(np.zeros((nz + 1, S)), u.reshape(1, S * n), pp)
+    _, x = run_segmented(make, n, segment_steps(n, work),
+                         [np.zeros((nz + 1, S)), u.reshape(1, S * n), pp], per_step=(1,),
+                         n_cols=S)
     return np.asarray(x).reshape(S, n)
 
 

@@ -9,6 +9,12 @@ or of ``L`` accumulated steps (:func:`accumulated`, for a step too large to inli
 :func:`oversampled` makes one step of several sub-intervals with the input given at their
 boundaries; :func:`map_scenarios` maps any of them over scenarios on the machine's threads.
 
+Evaluated from Python, a horizon is :func:`run_segmented`: calls of at most
+:func:`segment_steps` steps, each starting from the state the previous one ended in.  CasADi
+does not return to Python before a call has finished, and Python acts on Ctrl-C only between
+calls, so a whole horizon in one call (minutes on a long record) would hold a stop that long.
+The segments give the same numbers (the same step, on the same state, in the same order).
+
 Why the wrapper around ``mapaccum``: ``mapaccum`` maps every non-accumulated input column-wise
 over the horizon and broadcasts a single column.  A parameter input therefore has to be fixed to
 one column, or mapping the horizon over scenarios (``map``) would cycle the scenarios' parameter
@@ -19,11 +25,18 @@ result was wrong before this wrapper).
 from __future__ import annotations
 
 import casadi as ca
+import numpy as np
 
 from studio.numerics.compile import compile_function, threads
 
 __all__ = ["horizon", "unrolled", "accumulated", "oversampled", "chunked_horizon",
-           "compiled_horizon", "map_scenarios"]
+           "compiled_horizon", "map_scenarios", "SEGMENT_WORK", "segment_steps", "run_segmented"]
+
+#: SX instructions of the step times columns (scenarios) evaluated in one call of
+#: :func:`run_segmented`: measured 10 ns an instruction interpreted and 4 ns compiled on the
+#: loop step, so a call takes about 0.5 s (0.2 s compiled) and a stop is seen within a second.
+#: A count, not a timer, so that the segments (and the numbers) are the same on every machine.
+SEGMENT_WORK = 50_000_000
 
 
 def _inputs(step: ca.Function, n: int, per_step) -> list:
@@ -187,3 +200,82 @@ def map_scenarios(fn: ca.Function, n_scenarios: int, n_threads: int | None = Non
         return fn
     t = min(threads(n_threads), n_scenarios)
     return fn.map(n_scenarios, "thread", t) if t > 1 else fn.map(n_scenarios)
+
+
+def segment_steps(n_steps: int, work_per_step: int, align: int = 1,
+                  work: int | None = None) -> int:
+    """Steps per call of :func:`run_segmented` for about ``work`` instructions a call.
+
+    Parameters
+    ----------
+    n_steps : int
+        Steps of the horizon.
+    work_per_step : int
+        SX instructions of one step (``step.n_instructions()`` of the uncompiled step) times the
+        columns evaluated side by side (scenarios, particles).
+    align : int
+        The segment is a multiple of this (the steps of a compiled chunk, so that the chunks of
+        a segmented horizon are those of the whole one).
+    work : int, optional
+        Instructions per call (default :data:`SEGMENT_WORK`, read at each call so that a test
+        can make segments short).
+
+    Returns
+    -------
+    int
+        Between ``align`` and ``n_steps`` (``n_steps``: one call).
+    """
+    align = max(1, int(align))
+    work = SEGMENT_WORK if work is None else work
+    per = max(1, int(work) // max(1, int(work_per_step)))
+    per = max(align, per // align * align)
+    return min(int(n_steps), per)
+
+
+def run_segmented(make, n_steps: int, seg_steps: int, args, per_step=(1, 2, 3),
+                  n_cols: int = 1) -> list:
+    """Evaluate a horizon function over ``n_steps`` in calls of at most ``seg_steps`` steps.
+
+    Parameters
+    ----------
+    make : callable
+        ``make(L)`` returns the horizon function over ``L`` steps (:func:`horizon`, perhaps
+        mapped over ``n_cols`` scenarios by :func:`map_scenarios`); it is called with
+        ``seg_steps`` and with the length of the last segment, and should cache what it builds.
+    n_steps : int
+        Steps of the whole horizon.
+    seg_steps : int
+        Steps per call (:func:`segment_steps`).
+    args : sequence
+        The inputs of the whole horizon, input 0 the initial state ``(nw, n_cols)``; a per-step
+        input holds ``n_cols`` blocks of ``n_steps`` columns side by side (the layout of a
+        mapped horizon), the others are passed to every call unchanged.
+    per_step : sequence of int
+        Indices of the per-step inputs.
+    n_cols : int
+        Columns (scenarios) of the mapped function.
+
+    Returns
+    -------
+    list of numpy.ndarray
+        The outputs of the whole horizon, each ``(rows, n_cols * n_steps)`` in the same layout;
+        output 0 must be the state after each step (it starts the next call).
+    """
+    n, C = int(n_steps), int(n_cols)
+    if seg_steps >= n:
+        return [np.asarray(o) for o in make(n)(*args)]
+    seq = {i: np.asarray(args[i], float) for i in per_step}
+    seq = {i: a.reshape(a.shape[0], C, n) for i, a in seq.items()}
+    state = np.asarray(args[0], float).reshape(-1, C)
+    parts = []
+    for k0 in range(0, n, int(seg_steps)):
+        k1 = min(n, k0 + int(seg_steps))
+        call = list(args)
+        call[0] = state
+        for i, a in seq.items():
+            call[i] = a[:, :, k0:k1].reshape(a.shape[0], C * (k1 - k0))
+        outs = [np.asarray(o).reshape(-1, C, k1 - k0) for o in make(k1 - k0)(*call)]
+        state = outs[0][:, :, -1]
+        parts.append(outs)
+    return [np.concatenate([p[j] for p in parts], axis=2).reshape(parts[0][j].shape[0], C * n)
+            for j in range(len(parts[0]))]

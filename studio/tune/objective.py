@@ -21,7 +21,7 @@ import numpy as np
 from studio.errors import DesignError
 from studio.numerics.compile import compile_function
 from studio.numerics.horizon import horizon as loop_horizon
-from studio.numerics.horizon import map_scenarios
+from studio.numerics.horizon import map_scenarios, run_segmented, segment_steps
 from studio.numerics.sensitivity import sensitivity_step
 from studio.simulate import ClosedLoop, IOChain, noise_sequences, reference_for_controller
 
@@ -127,9 +127,7 @@ class TuningObjective:
         self.jit = jit
         self.seed = problem.seed if seed is None else seed
         self.evaluations = 0
-        self._f = None
-        self._fj = None
-        self._batch = {}
+        self._data = None  # built on first use (compiling takes seconds)
 
     def _setup(self):
         p = self.problem
@@ -147,24 +145,23 @@ class TuningObjective:
         pp = np.stack([plant.param_vector(s) for s in self.scenarios], axis=1)
         step = self.loop.step_function()
         jit = "auto" if self.jit else False
-        step_c = compile_function(step, jit)
-        horizon = loop_horizon(step_c, n)
+        self._step_c = compile_function(step, jit)
+        self._step_work = step.n_instructions()
         z = ca.MX.sym("z", len(self.scaling.names))
         pvec = self.controller.param_vector()
         entries = [ca.MX(float(v)) for v in pvec]
         for name, expr in zip(self.scaling.names, self.scaling.symbolic(z)):
             entries[self.controller.param_names.index(name)] = expr
-        pc = ca.vertcat(*entries)
+        # the cost is evaluated in three parts (parameters, the segmented horizon, the RMS), so
+        # that Ctrl-C is seen between segments; each part is the expression one function of z
+        # had, so the numbers are those of that function
+        self._pc = ca.Function("tuning_pc", [z], [ca.vertcat(*entries)], ["z"], ["p_ctrl"])
+        X = ca.MX.sym("x", 1, S * n)
+        E = ca.reshape(ca.repmat(ca.DM(r[None, :]), 1, S) - X, n, S)
+        self._rms = ca.Function("tuning_rms", [X], [ca.sqrt(ca.sum1(E ** 2) / n).T], ["x_m"],
+                                ["rms_m"])
         w0 = self.loop.initial_state()
-        # scenarios in parallel on the machine's cores; r, noise and dither are shared
-        # (common random numbers make the scenarios comparable)
-        mapped = map_scenarios(horizon, S)
-        _, out = mapped(ca.repmat(ca.DM(w0), 1, S), ca.repmat(ca.DM(rc[None, :]), 1, S),
-                        ca.repmat(ca.DM(noise[None, :]), 1, S), ca.repmat(ca.DM(dither), 1, S),
-                        ca.DM(pp), ca.repmat(pc, 1, S))
-        E = ca.reshape(ca.repmat(ca.DM(r[None, :]), 1, S) - out[0, :], n, S)
-        J = ca.sqrt(ca.sum1(E ** 2) / n).T
-        self._f = ca.Function("tuning_cost", [z], [J], ["z"], ["rms_m"])
+        self._horizons = {}
         # forward sensitivities of the loop w.r.t. the tuned controller parameters, propagated
         # step by step in one compiled function: exact derivatives at (1 + n_params) times the
         # cost of a simulation, instead of CasADi's generic derivative of the mapped horizon,
@@ -172,13 +169,46 @@ class TuningObjective:
         idx = [self.controller.param_names.index(nm) for nm in self.scaling.names]
         npc = len(idx)
         nw = self.loop.n_state
-        sens = compile_function(
-            sensitivity_step(step, step.index_in("p_ctrl"), idx, mode="forward", output=(1, 0),
-                             name="loop_sens_c"), jit)
-        self._sens = loop_horizon(sens, n, name="loop_sens")
-        self._sens_map = map_scenarios(self._sens, S)
+        sens = sensitivity_step(step, step.index_in("p_ctrl"), idx, mode="forward",
+                                output=(1, 0), name="loop_sens_c")
+        self._sens_c = compile_function(sens, jit)
+        self._sens_work = sens.n_instructions()
         self._n, self._S, self._npc, self._nw = n, S, npc, nw
         self._data = (w0, rc, noise, dither, pp, r)
+
+    def _horizon(self, kind: str, steps: int, cols: int) -> ca.Function:
+        """The loop (``kind="plain"``) or its sensitivities (``"sens"``) over ``steps`` steps,
+        mapped over ``cols`` scenario columns (built once)."""
+        key = (kind, steps, cols)
+        if key not in self._horizons:
+            step, name = (self._step_c, "loop") if kind == "plain" else (self._sens_c, "loop_sens")
+            self._horizons[key] = map_scenarios(loop_horizon(step, steps, name=name), cols)
+        return self._horizons[key]
+
+    def _simulate(self, kind: str, a0: np.ndarray, pcs: np.ndarray) -> np.ndarray:
+        """The loop's outputs for ``C`` columns: ``a0`` the initial state and ``pcs`` the
+        controller parameters per column (``(nw, C)``, ``(npc, C)``); columns ``j S`` to
+        ``j S + S - 1`` run the scenarios.  Evaluated in segments (a stop is seen within about
+        a second); returns the ``(rows, C n)`` outputs."""
+        w0, rc, noise, dither, pp, r = self._data
+        n, S = self._n, self._S
+        C = pcs.shape[1]
+        reps = C // S
+        args = [a0, np.tile(rc[None, :], (1, C)), np.tile(noise[None, :], (1, C)),
+                np.tile(dither, (1, C)), np.tile(pp, (1, reps)), pcs]
+        work = (self._step_work if kind == "plain" else self._sens_work) * C
+        _, out = run_segmented(lambda L: self._horizon(kind, L, C), n,
+                               segment_steps(n, work), args, (1, 2, 3), C)
+        return out
+
+    def _costs(self, Z: np.ndarray) -> np.ndarray:
+        """RMS per (scenario, point) for the points ``Z`` (``(n_z, P)``): ``(S, P)``."""
+        P, S = Z.shape[1], self._S
+        pcs = np.asarray(self._pc.map(P)(Z) if P > 1 else self._pc(Z[:, 0]))
+        w0 = self._data[0]
+        out = self._simulate("plain", np.tile(w0[:, None], (1, P * S)), np.repeat(pcs, S, axis=1))
+        rms = self._rms if P == 1 else self._rms.map(P)
+        return np.asarray(rms(out[0:1, :]))
 
     def _pc_and_dpc(self, z):
         """Controller parameter vector at ``z`` and d(tuned parameters)/dz (a diagonal)."""
@@ -194,7 +224,7 @@ class TuningObjective:
 
     def value_and_jacobian(self, z):
         """RMS error per scenario (m) and its Jacobian w.r.t. the optimiser variables."""
-        if self._f is None:
+        if self._data is None:
             self._setup()
         self.evaluations += 1
         z = np.asarray(z, float)
@@ -202,10 +232,7 @@ class TuningObjective:
         n, S, npc, nw = self._n, self._S, self._npc, self._nw
         pc, dpc = self._pc_and_dpc(z)
         a0 = np.concatenate([w0, np.zeros(nw * npc)])
-        args = [np.tile(a0[:, None], (1, S)), np.tile(rc[None, :], (1, S)),
-                np.tile(noise[None, :], (1, S)), np.tile(dither, (1, S)), pp,
-                np.tile(pc[:, None], (1, S))]
-        _, out = self._sens_map(*args)
+        out = self._simulate("sens", np.tile(a0[:, None], (1, S)), np.tile(pc[:, None], (1, S)))
         out = np.array(out).reshape(1 + npc, S, n)
         x = out[0]
         Sx = out[1:].transpose(1, 2, 0)  # (S, n, npc)
@@ -218,20 +245,18 @@ class TuningObjective:
 
     def value(self, z) -> np.ndarray:
         """RMS error per scenario, m."""
-        if self._f is None:
+        if self._data is None:
             self._setup()
         self.evaluations += 1
-        return np.array(self._f(np.asarray(z, float))).ravel()
+        return self._costs(np.asarray(z, float)[:, None]).ravel()
 
     def batch(self, Z: np.ndarray) -> np.ndarray:
         """RMS per (particle, scenario) for a batch ``Z`` of shape (n_points, n_z), one mapped call."""
-        if self._f is None:
+        if self._data is None:
             self._setup()
         n = Z.shape[0]
-        if n not in self._batch:
-            self._batch[n] = map_scenarios(self._f, n)
         self.evaluations += n
-        out = np.array(self._batch[n](np.asarray(Z, float).T))
+        out = self._costs(np.asarray(Z, float).T)
         return out.T.reshape(n, -1)
 
 
