@@ -70,6 +70,9 @@ def main(argv: list[str] | None = None) -> int:
 def interrupted_message(written) -> str:
     """What a stopped command says: nothing written (the previous outputs are intact), or
     which outputs were already complete when the stop came."""
+    # files written into a temporary directory (a stage's, a staged report's) were removed
+    # with it on the way out: only what still exists was an output
+    written = [p for p in written if p.exists()]
     if not written:
         return "interrupted; nothing was written"
     return "interrupted after writing " + ", ".join(str(p) for p in written)

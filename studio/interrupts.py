@@ -29,7 +29,8 @@ import threading
 from contextlib import contextmanager
 
 __all__ = ["Interrupted", "STOP_SIGNALS", "exit_code", "signal_of_returncode",
-           "raise_if_signalled", "signals_as_exceptions", "signals_deferred", "deferring_signals"]
+           "raise_if_signalled", "signals_as_exceptions", "signals_deferred", "deferring_signals",
+           "stops_noted"]
 
 #: signals that ask the studio to stop (SIGHUP where the platform has it)
 STOP_SIGNALS = tuple(s for s in (signal.SIGINT, signal.SIGTERM, getattr(signal, "SIGHUP", None))
@@ -177,3 +178,46 @@ def deferring_signals(fn):
         with signals_deferred():
             return fn(*args, **kwargs)
     return wrapper
+
+
+def _stop(signum: int) -> KeyboardInterrupt:
+    return KeyboardInterrupt() if signum == signal.SIGINT else Interrupted(signum)
+
+
+@contextmanager
+def stops_noted():
+    """Note the stop signals received in the block, acted on as before; an ordinary exception
+    that leaves the block after one is replaced by the stop.
+
+    For calls into CasADi: a :class:`KeyboardInterrupt` raised while it converts numpy
+    arguments is swallowed by its bindings and comes out as ``NotImplementedError: Wrong
+    number or type of arguments`` (seen on Ctrl-C between two segments of a horizon).
+
+    Yields
+    ------
+    list of int
+        The signals received so far.
+    """
+    seen: list[int] = []
+    if not _in_main_thread():
+        yield seen
+        return
+    old = {sig: signal.getsignal(sig) for sig in STOP_SIGNALS}
+
+    def noting(previous):
+        def handler(signum, frame):
+            seen.append(signum)
+            _deliver(signum, signal.SIG_DFL if previous is None else previous)
+        return handler
+
+    for sig, h in old.items():
+        signal.signal(sig, noting(h))
+    try:
+        yield seen
+    except Exception:
+        if seen:
+            raise _stop(seen[0]) from None
+        raise
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, signal.SIG_DFL if h is None else h)

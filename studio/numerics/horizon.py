@@ -27,6 +27,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
+from studio.interrupts import stops_noted
 from studio.numerics.compile import compile_function, threads
 
 __all__ = ["horizon", "unrolled", "accumulated", "oversampled", "chunked_horizon",
@@ -261,7 +262,13 @@ def run_segmented(make, n_steps: int, seg_steps: int, args, per_step=(1, 2, 3),
         The outputs of the whole horizon, each ``(rows, n_cols * n_steps)`` in the same layout;
         output 0 must be the state after each step (it starts the next call).
     """
-    n, C = int(n_steps), int(n_cols)
+    # a Ctrl-C between two calls must not come out of CasADi as a wrong-argument error
+    with stops_noted():
+        return _segments(make, int(n_steps), int(seg_steps), args, per_step, int(n_cols))
+
+
+def _segments(make, n: int, seg_steps: int, args, per_step, C: int) -> list:
+    """The loop of :func:`run_segmented`."""
     if seg_steps >= n:
         return [np.asarray(o) for o in make(n)(*args)]
     seq = {i: np.asarray(args[i], float) for i in per_step}
