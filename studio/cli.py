@@ -13,6 +13,7 @@ import importlib
 import json
 import pkgutil
 import sys
+import warnings
 
 from studio import __version__
 from studio import outputs
@@ -66,16 +67,27 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     first_write = len(outputs.WRITTEN)
-    try:
-        with signals_as_exceptions():
-            return int(args.func(args) or 0)
-    except StudioError as err:
-        print(f"studio {args.command}: error: {err}", file=sys.stderr)
-        return err.exit_code
-    except KeyboardInterrupt as exc:
-        print(f"studio {args.command}: {interrupted_message(outputs.WRITTEN[first_write:])}",
-              file=sys.stderr)
-        return exit_code(exc)
+    # warnings (numpy's RuntimeWarnings, say) are held: a refused command prints its one line
+    # only, a finished one prints each distinct warning once, as one line, after its output
+    with warnings.catch_warnings(record=True) as caught:
+        try:
+            with signals_as_exceptions():
+                code = int(args.func(args) or 0)
+        except StudioError as err:
+            print(f"studio {args.command}: error: {err}", file=sys.stderr)
+            return err.exit_code
+        except KeyboardInterrupt as exc:
+            print(f"studio {args.command}: "
+                  f"{interrupted_message(outputs.WRITTEN[first_write:])}", file=sys.stderr)
+            return exit_code(exc)
+    seen = set()
+    for w in caught:
+        text = " ".join(str(w.message).split())
+        if (w.category, text) not in seen:
+            seen.add((w.category, text))
+            print(f"studio {args.command}: warning: {w.category.__name__}: {text}",
+                  file=sys.stderr)
+    return code
 
 
 def interrupted_message(written) -> str:
