@@ -368,6 +368,9 @@ class StagedDirectory:
         ``legacy_owned(target) -> callable or None``: for a target without a listing (written
         before it existed), a rule ``owned(relative_posix_path) -> bool`` naming the studio's
         files, or None if the target is not the studio's at all (every file is the user's).
+    is_output : bool
+        Whether the directory is a result the command line reports as written when a stop
+        comes (False for the studio's own stores, such as a cache entry).
 
     Examples
     --------
@@ -377,8 +380,10 @@ class StagedDirectory:
     """
 
     def __init__(self, target, force: bool = False, what: str = "a report",
-                 allow_empty: bool = False, keep_unlisted: bool = True, legacy_owned=None):
+                 allow_empty: bool = False, keep_unlisted: bool = True, legacy_owned=None,
+                 is_output: bool = True):
         self.target = Path(target)
+        self.is_output = is_output  # False: the studio's own store (a cache entry), not a result
         self.force = bool(force)
         self.what = what
         self.allow_empty = allow_empty
@@ -469,7 +474,8 @@ class StagedDirectory:
                 _rename_noreplace(aside, self.target)
             raise
         self.published = True
-        WRITTEN.append(self.target)
+        if self.is_output:
+            WRITTEN.append(self.target)
         if aside is not None:
             self._keep_unlisted_from(aside)
         return self.target

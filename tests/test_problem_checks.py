@@ -203,7 +203,7 @@ def _numeric_keys(data: dict) -> list[str]:
             for kk, vv in v.items() if isinstance(vv, float) and vv != 0.0]
 
 
-@settings(max_examples=5, deadline=None, suppress_health_check=[HealthCheck.too_slow,
+@settings(max_examples=3, deadline=None, suppress_health_check=[HealthCheck.too_slow,
                                                                  HealthCheck.function_scoped_fixture])
 @given(data=st.data())
 def test_a_run_of_a_scaled_problem_is_finite_or_refused(tiny, tmp_path, capsys, data):

@@ -106,7 +106,7 @@ class StageCache:
         try:
             # another run may store the same entry meanwhile: equal keys mean equal results
             with StagedDirectory(entry, force=True, what="a cache entry",
-                                 keep_unlisted=False) as staged:
+                                 keep_unlisted=False, is_output=False) as staged:
                 (staged.path / "result.json").write_text(
                     json.dumps({"format": CACHE_FORMAT, "stage": stage, "result": result}),
                     encoding="utf-8")

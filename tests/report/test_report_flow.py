@@ -310,8 +310,9 @@ def test_sigterm_keeps_the_previous_report(runs):
             proc.kill()
             proc.wait()
         shutil.rmtree(cache, ignore_errors=True)
-    assert proc.returncode == 130, err
+    assert proc.returncode == 143, err  # 128 + SIGTERM
     assert "SIGTERM" in err and "not finished" in err
+    assert "interrupted; nothing was written" in err
     assert snapshot(out) == before
     assert leftovers(out.parent, out.name) == []
 
