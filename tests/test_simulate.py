@@ -283,3 +283,18 @@ def test_refinement_doubles_the_substeps_until_the_tolerance_is_met(thesis, monk
     assert res.accuracy["substeps"] == 2  # a fixed number is checked, not refined
     off = simulate(problem, build_controller(problem, "imc", filter_order=2), converge=False)
     assert off.accuracy == {}
+
+
+def test_a_diverged_run_is_refused_naming_the_scenario_and_the_time():
+    from studio.errors import SolverError
+
+    t = np.arange(6) * 1e-3
+    x = np.zeros((2, 6))
+    x[1, 4:] = np.inf  # scenario 1 diverges from the fifth sample on
+    u = np.zeros((2, 6))
+    res = SimResult(t_s=t, r_m=np.zeros(6), x_m=x, y_m=x, u_V=u, u_cmd_V=u,
+                    states=np.zeros((2, 4, 6)), scenarios=[{}, {"M_kg": 0.2}], controller="pid")
+    res.scenario(0).require_finite("pid")  # the nominal scenario is fine
+    with pytest.raises(SolverError, match=r"pid diverged in scenario 1 \({'M_kg': 0.2}\): the "
+                                          r"position is not finite from t = 0.004 s on"):
+        res.require_finite("pid")
