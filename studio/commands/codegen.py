@@ -33,7 +33,7 @@ def add_parser(sub):
                         "controller's defaults for the problem")
     p.add_argument("--any-problem", action="store_true",
                    help="use a --params file tuned for another problem (or for an edited problem "
-                        "file): refused by default; --force does not imply it")
+                        "file): refused by default; --force implies it")
     p.add_argument("--filter-order", type=filter_order_type(), default=None, metavar="N",
                    help="IMC filter order (imc, imc2dof, mimc); default 2 or the parameters "
                         "file's")
@@ -83,7 +83,7 @@ def run(args) -> int:
     res = codegen(problem, args.controller, params=args.params, precision=args.precision,
                   out_dir=args.out, verify=args.verify, force=args.force, prefix=args.prefix,
                   filter_order=args.filter_order, sil_horizon_s=args.sil_horizon_s,
-                  progress=progress, any_problem=args.any_problem)
+                  progress=progress, any_problem=args.any_problem or args.force)
     d = res.to_dict()  # paths relative to the output directory
     if args.json:
         emit_json({"out_dir": str(res.out_dir), **d})

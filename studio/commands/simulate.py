@@ -276,7 +276,8 @@ def _controller_from_args(problem, args):
 
     params, options = None, {}
     if args.params:
-        doc = load_params(args.params, args.controller, problem, args.any_problem)
+        doc = load_params(args.params, args.controller, problem,
+                          args.any_problem or args.force)
         params, options = doc["params"], dict(doc["options"])
         if args.filter_order is not None:
             raise StudioError("--filter-order comes from the parameters file; drop one of them")
@@ -309,7 +310,7 @@ def add_parser(sub):
                         "controller's defaults")
     p.add_argument("--any-problem", action="store_true",
                    help="use a --params file tuned for another problem (or for an edited problem "
-                        "file): refused by default; --force does not imply it")
+                        "file): refused by default; --force implies it")
     p.add_argument("--filter-order", type=filter_order_type(), default=None, metavar="N",
                    help="IMC filter order (without --params)")
     p.add_argument("--scenarios", action="store_true",

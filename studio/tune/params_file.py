@@ -15,7 +15,8 @@ loaded problem:
   string) inside its domain (:meth:`studio.controllers.base.Controller.param_problems`);
 - ``problem`` and ``problem_sha256``: the loaded problem's name and file hash.  A file tuned for
   another problem (or for an edited problem file) is refused unless ``any_problem`` is given
-  (the command-line flag ``--any-problem``; ``--force`` only ever means overwriting outputs).
+  (the command-line flag ``--any-problem``; ``--force``, the user's override of every refusal
+  that protects a result, implies it in ``simulate`` and ``codegen``).
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ PROBLEM_KEYS = {"problem": str, "problem_sha256": str}
 #: informational keys (the tuning summary)
 OPTIONAL_KEYS = {"result": dict}
 #: how to use a file for another problem, quoted in the refusals
-ANY_PROBLEM_HINT = "pass --any-problem to use it anyway"
+ANY_PROBLEM_HINT = "pass --any-problem (or --force) to use it anyway"
 #: how to get a valid file, quoted in the refusals
 RETUNE_HINT = "write one with 'studio tune ... --out FILE'"
 _HASH_SHOWN = 16  # hex digits of a sha256 shown in a message

@@ -331,8 +331,8 @@ def test_cli_other_problem_needs_any_problem(tmp_path, capsys):
     argv = ["codegen", "imc", "-p", TINY, "--params", str(path), "--out", str(tmp_path / "c")]
     _one_line_exit_2(capsys, argv, "tuned for problem 'thesis'", thesis.sha256[:16],
                      "--any-problem")
-    _one_line_exit_2(capsys, argv + ["--force"], "--any-problem")  # --force is not enough
     assert main(argv + ["--any-problem"]) == 0
+    assert main(argv + ["--force"]) == 0  # the override of every refusal implies it
     capsys.readouterr()
 
 
