@@ -51,6 +51,14 @@ extern "C" {
 /* Output limits in V; imc2dof_step never returns a value outside them. */
 #define IMC2DOF_U_MIN_V (-20.0f)
 #define IMC2DOF_U_MAX_V 100.0f
+/* Largest |r_m| and |y_m| in m that imc2dof_step accepts; a sample beyond it is rejected
+ * like a non-finite one.
+ * 10 times the largest position of problem 'p841' (sensor range [-2e-06, 1.8e-05] m, reference
+ * peak 1.2e-05 m): a working sensor reads nothing beyond its range, and the margin keeps the
+ * controller's arithmetic far from overflow. */
+#define IMC2DOF_INPUT_LIMIT_M 0.00018f
+/* Non-finite kernel results in a row after which imc2dof_step resets the state. */
+#define IMC2DOF_RESET_AFTER 3
 /* Control period in s the controller was designed for. */
 #define IMC2DOF_TS_S 4e-05f
 
@@ -59,17 +67,22 @@ typedef struct imc2dof_state {
     /* State vector; IMC2DOF_N_STATE entries are used (at least one is declared, as C89 has
      * no empty arrays). */
     float x[12];
-    /* Last output in V, returned while inputs are not finite. */
+    /* Last output in V, returned by a rejected step. */
     float u_hold_V;
-    /* Steps rejected for a non-finite input or result. */
+    /* Steps rejected for an out-of-range or non-finite input, or a non-finite result. */
     unsigned long n_rejected;
+    /* Resets of x to the initial state after IMC2DOF_RESET_AFTER rejected results in a row. */
+    unsigned long n_reset;
+    /* Rejected results since the last accepted step or reset. */
+    unsigned int n_failed_in_row;
 } imc2dof_state;
 
 /* Reset the state to its exported initial value. */
 void imc2dof_init(imc2dof_state *s);
 
 /* One control period: reference r_m and measured position y_m in m, returns the actuator
- * voltage in V within [IMC2DOF_U_MIN_V, IMC2DOF_U_MAX_V]. */
+ * voltage in V within [IMC2DOF_U_MIN_V, IMC2DOF_U_MAX_V].  Any input is safe: a NaN,
+ * infinite or out-of-range sample is rejected and the last output held (rules in imc2dof.c). */
 float imc2dof_step(imc2dof_state *s, float r_m, float y_m);
 
 #ifdef __cplusplus
