@@ -241,23 +241,50 @@ static int ff_is_finite(float v)
     return v >= -FLT_MAX && v <= FLT_MAX;
 }
 
-void ff_init(ff_state *s)
+/* True for |v| <= FF_INPUT_LIMIT_M; false for NaN (both comparisons fail) and for the
+ * infinities (the limit is finite). */
+static int ff_in_range(float v)
+{
+    return v >= -FF_INPUT_LIMIT_M && v <= FF_INPUT_LIMIT_M;
+}
+
+/* A subnormal input (0 < |v| < FLT_MIN) becomes a zero of its sign, as the C67x FPU reads it;
+ * every other value, zeros included, is returned unchanged. */
+static float ff_flush(float v)
+{
+    return (v > -FLT_MIN && v < FLT_MIN) ? v * 0 : v;
+}
+
+static void ff_load_state0(ff_state *s)
 {
     int i;
     for (i = 0; i < 7; ++i) {
         s->x[i] = ff_state0[i];
     }
+}
+
+void ff_init(ff_state *s)
+{
+    ff_load_state0(s);
     /* Until a first valid step, hold 0 V. */
     s->u_hold_V = 0.0f;
     s->n_rejected = 0;
+    s->n_reset = 0;
+    s->n_failed_in_row = 0;
 }
 
-/* Non-finite samples: if r_m or y_m is NaN or infinite (a dropped ADC frame, a sensor fault), the
- * step is skipped: the state is left unchanged and the last valid output is held.  Holding is
- * chosen over a jump to a fixed "safe" voltage because a voltage step excites the stage's
- * resonance; the held value is within the limits by construction.  The same applies if the
- * kernel itself produces a non-finite output or state (overflow inside the controller), so the
- * state can never become NaN.  s->n_rejected counts such steps for the supervisor. */
+/* Rejected samples: if r_m or y_m is NaN, infinite or beyond FF_INPUT_LIMIT_M in
+ * magnitude (a dropped ADC frame, a sensor fault, a corrupted reference), the step is skipped:
+ * the state is left unchanged and the last valid output is held, so the sample has no effect on
+ * any later step.  Holding is chosen over a jump to a fixed "safe" voltage because a voltage step
+ * excites the stage's resonance; the held value is within the limits by construction.  A
+ * subnormal input is taken as zero (see ff_flush).
+ * Rejected results: if the kernel produces a non-finite output or state (overflow inside the
+ * controller), the step is rejected the same way, so the state can never become NaN or
+ * infinite.  After FF_RESET_AFTER such steps in a row the state itself is the cause (it
+ * overflows whatever the input): it is reset to its initial value, the output still held, and
+ * the next step starts afresh.  s->n_rejected counts the rejected steps, s->n_reset the resets,
+ * for the supervisor.  Accepted inputs take exactly the path they took without these checks. */
 float ff_step(ff_state *s, float r_m, float y_m)
 {
     const float *arg[4];
@@ -267,10 +294,12 @@ float ff_step(ff_state *s, float r_m, float y_m)
     int i;
     int ok;
 
-    if (!ff_is_finite(r_m) || !ff_is_finite(y_m)) {
+    if (!ff_in_range(r_m) || !ff_in_range(y_m)) {
         s->n_rejected++;
         return s->u_hold_V;
     }
+    r_m = ff_flush(r_m);
+    y_m = ff_flush(y_m);
     for (i = 0; i < 4; ++i) {
         arg[i] = 0;
     }
@@ -292,8 +321,14 @@ float ff_step(ff_state *s, float r_m, float y_m)
     }
     if (!ok) {
         s->n_rejected++;
+        if (++s->n_failed_in_row >= FF_RESET_AFTER) {
+            ff_load_state0(s);
+            s->n_failed_in_row = 0;
+            s->n_reset++;
+        }
         return s->u_hold_V;
     }
+    s->n_failed_in_row = 0;
     for (i = 0; i < 7; ++i) {
         s->x[i] = x_next[i];
     }

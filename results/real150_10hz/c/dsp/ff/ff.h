@@ -49,6 +49,14 @@ extern "C" {
 /* Output limits in V; ff_step never returns a value outside them. */
 #define FF_U_MIN_V (-150.0f)
 #define FF_U_MAX_V 150.0f
+/* Largest |r_m| and |y_m| in m that ff_step accepts; a sample beyond it is rejected
+ * like a non-finite one.
+ * 10 times the largest position of problem 'real150_10hz_dsp' (sensor range [-5e-05, 5e-05] m,
+ * reference peak 0.0001 m): a working sensor reads nothing beyond its range, and the margin
+ * keeps the controller's arithmetic far from overflow. */
+#define FF_INPUT_LIMIT_M 0.001f
+/* Non-finite kernel results in a row after which ff_step resets the state. */
+#define FF_RESET_AFTER 3
 /* Control period in s the controller was designed for. */
 #define FF_TS_S 0.0002f
 
@@ -57,17 +65,22 @@ typedef struct ff_state {
     /* State vector; FF_N_STATE entries are used (at least one is declared, as C89 has
      * no empty arrays). */
     float x[7];
-    /* Last output in V, returned while inputs are not finite. */
+    /* Last output in V, returned by a rejected step. */
     float u_hold_V;
-    /* Steps rejected for a non-finite input or result. */
+    /* Steps rejected for an out-of-range or non-finite input, or a non-finite result. */
     unsigned long n_rejected;
+    /* Resets of x to the initial state after FF_RESET_AFTER rejected results in a row. */
+    unsigned long n_reset;
+    /* Rejected results since the last accepted step or reset. */
+    unsigned int n_failed_in_row;
 } ff_state;
 
 /* Reset the state to its exported initial value. */
 void ff_init(ff_state *s);
 
 /* One control period: reference r_m and measured position y_m in m, returns the actuator
- * voltage in V within [FF_U_MIN_V, FF_U_MAX_V]. */
+ * voltage in V within [FF_U_MIN_V, FF_U_MAX_V].  Any input is safe: a NaN,
+ * infinite or out-of-range sample is rejected and the last output held (rules in ff.c). */
 float ff_step(ff_state *s, float r_m, float y_m);
 
 #ifdef __cplusplus
