@@ -274,7 +274,7 @@ class ClosedLoop:
         pl, ctrl, io = self.plant, self.controller, self.io
         nz, nc, nd = pl.n_state, ctrl.n_state, io.delay_samples
         w = ca.SX.sym("w", self.n_state)
-        r = ca.SX.sym("r")
+        r = ca.SX.sym("r", ctrl.n_reference)
         noise = ca.SX.sym("noise")
         dither = ca.SX.sym("dither", 2)
         pp = ca.SX.sym("p_plant", len(pl.param_names))
@@ -350,23 +350,43 @@ class ClosedLoop:
         f = self.horizon_function(n_samples, whole)
         return f if n_scenarios == 1 else map_scenarios(f, n_scenarios)
 
+    def _reference_rows(self, r_ctrl_m, S: int) -> np.ndarray:
+        """The ``r`` input of ``S`` scenarios side by side, ``(n_reference, S * N)``.
+
+        ``r_ctrl_m`` is ``(N,)`` (one reference row, shared), ``(n_reference, N)`` (shared) or
+        ``(S, n_reference, N)`` (a table voltage per scenario, say).
+        """
+        nr = self.controller.n_reference
+        r = np.asarray(r_ctrl_m, float)
+        if r.ndim == 1:
+            r = r[None, :]
+        if r.ndim == 2:
+            if r.shape[0] != nr:
+                raise ValueError(f"controller '{self.controller.name}' takes {nr} reference "
+                                 f"row(s), got {r.shape[0]}")
+            return np.tile(r, (1, S))
+        if r.ndim != 3 or r.shape[:2] != (S, nr):
+            raise ValueError(f"per-scenario reference must be (S={S}, {nr}, N), got {r.shape}")
+        return np.concatenate(list(r), axis=1)
+
     def run(self, r_ctrl_m, noise_m, dither, p_plant: np.ndarray, p_ctrl: np.ndarray):
-        """Numerical run; ``p_plant`` ``(n_par,)`` or ``(n_par, S)``.  Returns ``(w, out)`` arrays
-        of shape ``(S, ., N)``.
+        """Numerical run; ``p_plant`` ``(n_par,)`` or ``(n_par, S)``; ``r_ctrl_m`` as in
+        :meth:`_reference_rows`.  Returns ``(w, out)`` arrays of shape ``(S, ., N)``.
 
         The horizon is evaluated in segments (:func:`~studio.numerics.horizon.run_segmented`) of
         whole compiled chunks, so that Ctrl-C is seen within about a second; the numbers are
         those of one call.
         """
-        n = len(r_ctrl_m)
         pp = np.atleast_2d(np.asarray(p_plant, float).T).T
         if pp.ndim == 1:
             pp = pp[:, None]
         S = pp.shape[1]
-        args = [self.initial_state(), np.asarray(r_ctrl_m)[None, :], np.asarray(noise_m)[None, :],
+        rc = self._reference_rows(r_ctrl_m, S)
+        n = rc.shape[1] // S
+        args = [self.initial_state(), rc, np.asarray(noise_m)[None, :],
                 np.asarray(dither), pp, np.asarray(p_ctrl, float)]
         if S > 1:
-            args = [np.tile(args[0][:, None], (1, S)), np.tile(args[1], (1, S)),
+            args = [np.tile(args[0][:, None], (1, S)), rc,
                     np.tile(args[2], (1, S)), np.tile(args[3], (1, S)), pp, args[5]]
         mapped = {}
 
@@ -477,6 +497,26 @@ def reference_for_controller(problem, controller: Controller, t_s: np.ndarray) -
     return problem.reference_m(t_ext)
 
 
+def with_table(controller: Controller, rc: np.ndarray, table_V, n_scenarios: int) -> np.ndarray:
+    """The ``r`` input of ``controller``: the reference row ``rc`` (N,), with the voltage table
+    ``table_V`` ((N,) or (n_scenarios, N), V) as a second row when the controller takes one."""
+    if controller.n_reference == 1:
+        if table_V is not None:
+            raise ValueError(f"controller '{controller.name}' takes no voltage table")
+        return rc
+    if table_V is None:
+        raise ValueError(f"controller '{controller.name}' needs its voltage table (table_V)")
+    v = np.asarray(table_V, float)
+    rc = np.asarray(rc, float)
+    if v.shape[-1] != rc.shape[-1] or v.ndim not in (1, 2) or (
+            v.ndim == 2 and v.shape[0] != n_scenarios):
+        raise ValueError(f"voltage table of shape {v.shape} for {n_scenarios} scenario(s) of "
+                         f"{rc.shape[-1]} samples")
+    if v.ndim == 1:
+        return np.vstack([rc, v])
+    return np.stack([np.vstack([rc, vi]) for vi in v])
+
+
 def noise_sequences(n: int, io: IOChain, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """Seeded sensor noise (m, shape (n,)) and quantiser dithers (shape (2, n), in LSB, U(-1/2, 1/2))."""
     rng = np.random.default_rng(seed)
@@ -503,7 +543,7 @@ def _check_substeps(plant, Ts_s: float, substeps: int, integrator: str) -> None:
 def simulate(problem, controller: Controller | None = None, *, scenarios: list[dict] | None = None,
              io: IOChain | None = None, quantize: str = "exact", seed: int | None = None,
              r_ctrl: np.ndarray | None = None, t_s: np.ndarray | None = None,
-             plant=None, converge: bool = True) -> SimResult:
+             plant=None, converge: bool = True, table_V: np.ndarray | None = None) -> SimResult:
     """Simulate ``controller`` on ``problem`` (closed loop; open loop if the controller ignores y).
 
     Parameters
@@ -531,6 +571,10 @@ def simulate(problem, controller: Controller | None = None, *, scenarios: list[d
         Check the run against its converged reference and refine the sub-steps until it agrees
         (see the module docstring); False: one run with the default sub-steps, unchecked (what
         a per-step loop that must reproduce it bit for bit needs).
+    table_V : array, optional
+        For a controller with a voltage table (``n_reference = 2``,
+        :class:`studio.controllers.table.VoltageTable`): the table's voltage for the command at
+        each sample, V, ``(N,)`` shared by the scenarios or ``(S, N)`` one per scenario.
 
     Returns
     -------
@@ -549,6 +593,7 @@ def simulate(problem, controller: Controller | None = None, *, scenarios: list[d
     else:
         r = rc = np.asarray(r_ctrl, float)
     scen = scenarios if scenarios is not None else [{}]
+    rc = with_table(controller, rc, table_V, len(scen))
     pp = np.stack([plant.param_vector(s) for s in scen], axis=1)
     noise, dither = noise_sequences(len(t), io, problem.seed if seed is None else seed)
     sim = problem.simulation

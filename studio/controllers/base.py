@@ -9,7 +9,9 @@ with inputs named ``["state", "r", "y", "p"]`` and outputs ``["u", "state_next"]
 - ``state``: the controller's internal state vector (length :attr:`Controller.n_state`);
 - ``r``: the reference position in m.  A controller with ``preview_samples = P > 0`` receives
   ``r = r(t_{k+P})``, the reference P samples ahead (the trajectory is known in advance), and keeps
-  the samples it needs in its own state; with ``P = 0`` it receives ``r(t_k)``;
+  the samples it needs in its own state; with ``P = 0`` it receives ``r(t_k)``.  A controller
+  with ``n_reference = 2`` (a voltage table, :mod:`studio.controllers.table`) receives
+  ``r = [r(t_{k+P}) in m, v_k in V]``, ``v_k`` the table's voltage for the command at sample k;
 - ``y``: the measured position in m at sample k (after the sensor chain);
 - ``p``: the controller parameters (length ``len(param_names)``), a flat vector so tuning can
   differentiate with respect to it;
@@ -72,6 +74,9 @@ class Controller(abc.ABC):
     name: str = "controller"
     #: Reference samples of preview the step function needs (see module docstring).
     preview_samples: int = 0
+    #: Rows of the ``r`` input: 1 (the reference), or 2 (the reference and a table voltage in V,
+    #: see the module docstring).
+    n_reference: int = 1
     #: Structural options a parameters file may record: constructor keyword -> its admissible
     #: values (:mod:`studio.controllers.domains`).  Objects (``feedforward=``) are never recorded.
     option_domains: dict = {}
@@ -174,7 +179,7 @@ class Controller(abc.ABC):
         if self._fun is None:
             n = max(self.n_state, 0)
             state = ca.SX.sym("state", n)
-            r = ca.SX.sym("r")
+            r = ca.SX.sym("r", self.n_reference)
             y = ca.SX.sym("y")
             p = ca.SX.sym("p", len(self.param_names))
             u, state_next = self._build(state, r, y, p)

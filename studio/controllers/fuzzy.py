@@ -479,7 +479,8 @@ class FuzzyController(Controller):
             u_ff, x_ff_next = 0.0, ca.SX(0, 1)
         # With preview, r is P samples ahead; the error needs the current sample r(t_k).
         buf = state[n_ff:n_ff + P]
-        r_now = buf[0] if P else r
+        # a voltage table's two rows (studio.controllers.table): the reference is the first
+        r_now = buf[0] if P else (r[0] if self.n_reference == 2 else r)
         buf_next = ca.vertcat(buf[1:], r) if P else ca.SX(0, 1)
         x = state[n_ff + P]
 

@@ -24,6 +24,7 @@ CONTROLLERS: dict[str, tuple[str, str]] = {
     "imc2dof-filter": ("studio.controllers.imc", "IMC2DOF"),
     "mimc": ("studio.controllers.imc", "ModifiedIMC"),
     "fuzzy": ("studio.controllers.fuzzy", "FuzzyController"),
+    "table": ("studio.controllers.table", "TableFeedForward"),
 }
 
 
