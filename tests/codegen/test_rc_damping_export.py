@@ -10,18 +10,18 @@ from studio.codegen.verify import compare_open_loop, default_inputs
 
 
 @pytest.fixture(scope="module")
-def designed(thesis_scan):
+def designed(scan_problem):
     from studio.controllers.damping import DampedTracking
     from studio.controllers.repetitive import RepetitiveController
     from studio.simulate import control_context
 
-    ctx = control_context(thesis_scan)
-    return {"rc": RepetitiveController(ctx, period_s=thesis_scan.reference_period_s()),
+    ctx = control_context(scan_problem)
+    return {"rc": RepetitiveController(ctx, period_s=scan_problem.reference_period_s()),
             "damped": DampedTracking(ctx)}
 
 
 @pytest.fixture(scope="module")
-def thesis_scan():
+def scan_problem():
     from pathlib import Path
 
     from studio.problem import load_problem
