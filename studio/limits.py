@@ -52,6 +52,8 @@ MIN_TOLERANCE_M = 1e-15
 MAX_ITERATIONS = 1_000_000
 #: particles of a swarm
 MAX_PARTICLES = 10_000
+#: learning trials of an ILC run
+MAX_TRIALS = 1000
 #: IMC-family filter order (the discretised filter's conditioning degrades beyond it)
 MAX_FILTER_ORDER = 8
 #: local worker processes

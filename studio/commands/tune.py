@@ -8,7 +8,7 @@ import sys
 from studio.commands._common import (
     add_force, add_json, add_problem, count_type, duration_type, filter_order_type,
     iterations_type, load, seed_type)
-from studio.limits import MAX_WORKERS
+from studio.limits import MAX_TRIALS, MAX_WORKERS
 from studio.outputs import write_text
 
 from studio.controllers.registry import DESIGNABLE as CONTROLLER_NAMES
@@ -20,8 +20,9 @@ def add_parser(sub):
                        description="Tune CONTROLLER's parameters to minimise the worst-case (or "
                                    "mean) RMS tracking error over the nominal plant and its "
                                    "parameter-variation scenarios, full I/O chain in the loop.")
-    p.add_argument("controller", choices=CONTROLLER_NAMES, metavar="CONTROLLER",
-                   help=f"one of {', '.join(CONTROLLER_NAMES)}")
+    p.add_argument("controller", choices=CONTROLLER_NAMES + ("ilc",), metavar="CONTROLLER",
+                   help=f"one of {', '.join(CONTROLLER_NAMES)}, or ilc (iterative learning of "
+                        "a voltage table over trials of the reference)")
     add_problem(p)
     p.add_argument("--filter-order", type=filter_order_type(), default=None, metavar="N",
                    help="IMC filter order (imc, imc2dof, mimc); default: enumerate 2, 3, 4")
@@ -43,9 +44,51 @@ def add_parser(sub):
                    help="evaluate scenarios on an existing Dask scheduler")
     p.add_argument("--out", default=None, metavar="FILE",
                    help="write the tuned parameters (JSON) for simulate/compare/codegen")
+    p.add_argument("--trials", type=count_type(MAX_TRIALS, "MAX_TRIALS"), default=10, metavar="N",
+                   help="ilc: learning trials after the first (default 10)")
+    p.add_argument("--base", default="ff", metavar="NAME",
+                   help="ilc: the feedback under the table: ff (none, default), ff-pid, pid, "
+                        "imc, imc2dof, fuzzy (their default parameters)")
     add_force(p)
     add_json(p)
     p.set_defaults(func=run)
+
+
+def run_ilc_command(args, problem) -> int:
+    """``studio tune ilc``: learn each scenario's table; ``--out DIR`` writes the trials."""
+    from studio.cli import emit_json
+    from studio.errors import StudioError
+    from studio.learning.ilc import run_ilc, write_trials
+    from studio.outputs import check_target
+
+    if args.out:
+        check_target(args.out, args.force, "ILC trials")
+    opts = {}
+    if args.filter_order is not None:
+        opts["filter_order"] = args.filter_order
+    if args.optimizer != "gradient" or args.workers or args.scheduler or args.horizon_s:
+        raise StudioError("ilc learns over whole trials of the reference; --optimizer, "
+                          "--workers, --scheduler and --horizon-s do not apply")
+    show = sys.stderr.isatty() and not args.json
+    result = run_ilc(problem, args.base, trials=args.trials, seed=args.seed,
+                     progress=(lambda line: print(line, file=sys.stderr)) if show else None,
+                     **opts)
+    if args.out:
+        write_trials(args.out, result, problem, force=args.force)
+    if args.json:
+        emit_json(result.to_dict())
+        return 0
+    d = result.design
+    q = "none" if d.q_cutoff_Hz is None else f"{d.q_cutoff_Hz:.0f} Hz"
+    print(f"ilc on {result.controller} ({args.trials} trials, {len(result.scenarios)} scenarios, "
+          f"{result.wall_s:.1f} s): gain {d.gain}, Q cutoff {q}, rho {d.rho_rel:g}, "
+          f"contraction {max(d.contraction):.4f}")
+    for j, row in enumerate(result.rms_m):
+        print(f"  trial {j:3d}: worst RMS {row.max() * 1e9:9.3f} nm, nominal "
+              f"{row[0] * 1e9:9.3f} nm")
+    if args.out:
+        print(f"  wrote {args.out}")
+    return 0
 
 
 def run(args) -> int:
@@ -56,6 +99,8 @@ def run(args) -> int:
     from studio.tune.tuner import tune
 
     problem = load(args)
+    if args.controller == "ilc":
+        return run_ilc_command(args, problem)
     if args.filter_order is not None and args.filter_order < 2 and args.controller in FILTER_ORDER:
         raise StudioError(f"--filter-order {args.filter_order} is below the plant's relative degree "
                           "(2): the IMC controller would be improper; use 2 or more")

@@ -25,6 +25,8 @@ CONTROLLERS: dict[str, tuple[str, str]] = {
     "mimc": ("studio.controllers.imc", "ModifiedIMC"),
     "fuzzy": ("studio.controllers.fuzzy", "FuzzyController"),
     "table": ("studio.controllers.table", "TableFeedForward"),
+    "rc": ("studio.controllers.repetitive", "RepetitiveController"),
+    "damped-pi": ("studio.controllers.damping", "DampedTracking"),
 }
 
 
@@ -119,4 +121,10 @@ def build_controller(problem, name: str, params: dict | None = None, **options) 
     delay)."""
     from studio.simulate import control_context
 
+    if name == "rc" and "period_s" not in options:
+        period = problem.reference_period_s()
+        if period is None:
+            raise DesignError("controller 'rc' repeats the reference's period; the problem's "
+                              "reference is not periodic (use sine, triangle or rectified_sine)")
+        options["period_s"] = period
     return make_controller(name, control_context(problem), params, **options)

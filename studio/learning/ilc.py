@@ -1,0 +1,439 @@
+"""Iterative learning control of the applied voltage over trials of a periodic scan.
+
+A trial is the problem's whole reference horizon, started from rest (plant at rest, hysteresis
+state zero).  The set-point path of the loop is a voltage table (:mod:`studio.controllers.table`)
+on top of a feedback controller, or alone (``"ff"``: no feedback).  After trial ``j`` the table is
+updated from the measured error ``e_j = r - y_j`` (what the DSP sees) by
+
+    ``v_j = v_0 + dv_j``,  ``dv_{j+1} = Q (dv_j + gamma L e_j)``,
+
+with ``L = (J^T J + rho I)^{-1} J^T`` the norm-optimal learning filter of the design model's
+lifted system ``J`` (:mod:`studio.learning.lifted`, shifted by the loop's relative delay so that
+every command has an effect), ``gamma`` the learning gain and ``Q`` a zero-phase low-pass (robustness)
+filter acting on the learned correction ``dv`` (not on the starting table ``v_0``, the
+inverse-model or optimal feedforward, whose corners it would round).  Each variation scenario learns its own table on its own plant, as each physical stage
+would, with fresh sensor noise in every trial.
+
+Design (:func:`design_ilc`).  Every candidate ``(gamma, Q cutoff, rho)`` of a fixed, problem-
+independent grid is checked on every scenario's lifted system ``J_s``: convergence is monotonic
+in the 2-norm of the table when ``||Q (I - gamma L J_s)||_2 < 1``.  Among the monotonic ones the
+design takes the one whose predicted worst-case RMS after the requested number of trials (the
+lifted linear iteration run from each scenario's first-trial error, with the sensor's noise) is
+smallest.  The prediction is a design aid; every reported RMS comes from the simulated trials.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from studio.controllers.table import TABLE_HOSTS, table_samples, with_table_feedforward
+from studio.errors import DesignError
+from studio.learning.lifted import lifted_jacobian, relative_delay
+
+__all__ = ["ILCDesign", "ILCResult", "design_ilc", "run_ilc", "q_filter_matrix",
+           "learning_filter", "MAX_ILC_SAMPLES", "GAINS", "Q_CUTOFFS", "RHOS"]
+
+#: the longest trial the lifted design handles (dense N x N matrices: 5000 samples, 200 MB each)
+MAX_ILC_SAMPLES = 5000
+#: learning gains tried by the design
+GAINS = (1.0, 0.8, 0.6, 0.4)
+#: Q-filter cutoffs tried, as fractions of the Nyquist frequency (None: no filter)
+Q_CUTOFFS = (None, 0.8, 0.6, 0.4, 0.25)
+#: regularisations of the learning filter, relative to ``||J||_2^2``
+RHOS = (1e-6, 1e-4, 1e-2)
+
+
+def q_filter_matrix(n: int, cutoff: float | None) -> np.ndarray:
+    """The lifted zero-phase low-pass ``Q`` (n x n): a second-order Butterworth run forwards and
+    backwards (``scipy.signal.filtfilt``, odd extension at the ends) at ``cutoff`` times the
+    Nyquist frequency; the identity for None."""
+    if cutoff is None:
+        return np.eye(n)
+    from scipy.signal import butter, filtfilt
+
+    b, a = butter(2, cutoff)
+    return filtfilt(b, a, np.eye(n), axis=0, padlen=min(n - 1, 3 * max(len(a), len(b))))
+
+
+def learning_filter(J: np.ndarray, rho_rel: float) -> np.ndarray:
+    """Norm-optimal ``L = (J^T J + rho I)^{-1} J^T``, ``rho = rho_rel ||J||_2^2``."""
+    s = np.linalg.norm(J, 2)
+    return np.linalg.solve(J.T @ J + rho_rel * s * s * np.eye(J.shape[1]), J.T)
+
+
+def _contraction(Q: np.ndarray, gain: float, L: np.ndarray, J: np.ndarray) -> float:
+    """``||Q (I - gain L J)||_2`` by Lanczos (scipy ``svds``) on the operator, never formed."""
+    from scipy.sparse.linalg import LinearOperator, svds
+
+    n = Q.shape[0]
+    op = LinearOperator((n, n), dtype=float,
+                        matvec=lambda x: Q @ (x - gain * (L @ (J @ x))),
+                        rmatvec=lambda x: (lambda z: z - gain * (J.T @ (L.T @ z)))(Q.T @ x))
+    return float(svds(op, k=1, return_singular_vectors=False, random_state=0, tol=1e-6)[0])
+
+
+@dataclass
+class ILCDesign:
+    """The chosen learning law and the evidence for it.
+
+    Attributes
+    ----------
+    gain : float
+        Learning gain ``gamma``.
+    q_cutoff : float or None
+        Q-filter cutoff as a fraction of the Nyquist frequency (None: no filter).
+    q_cutoff_Hz : float or None
+        The same in Hz.
+    rho_rel : float
+        Regularisation of the learning filter relative to ``||J||_2^2``.
+    shift : int
+        The loop's relative delay in samples (commands act ``shift`` samples later).
+    contraction : list of float
+        ``||Q (I - gamma L J_s)||_2`` per scenario (< 1: monotonic convergence).
+    predicted_rms_m : list of float
+        Predicted RMS per scenario after the design's trial count (lifted linear model), m.
+    candidates : list of dict
+        Every candidate checked: its settings, worst contraction and predicted worst RMS.
+    """
+
+    gain: float
+    q_cutoff: float | None
+    q_cutoff_Hz: float | None
+    rho_rel: float
+    shift: int
+    contraction: list = field(default_factory=list)
+    predicted_rms_m: list = field(default_factory=list)
+    candidates: list = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+@dataclass
+class ILCResult:
+    """The trials of an ILC run.
+
+    Attributes
+    ----------
+    controller : str
+        The feedback controller under the table (``"ff"``: none).
+    design : ILCDesign
+    rms_m : numpy.ndarray, shape (trials + 1, S)
+        RMS of ``x - r`` over the whole horizon after every trial (row 0: the starting table), m.
+    tables_V : numpy.ndarray, shape (S, N)
+        Each scenario's table after the last update (what the next trial would play), V.
+    last : studio.simulate.SimResult
+        The last simulated trial (every scenario).
+    seeds : list of int
+        The sensor-noise seed of every trial.
+    scenarios : list of dict
+    start : str
+        What the first table was (``"inverse"``, ``"optimal"``, ``"zero"``).
+    wall_s : float
+    """
+
+    controller: str
+    design: ILCDesign
+    rms_m: np.ndarray
+    tables_V: np.ndarray
+    last: object
+    seeds: list
+    scenarios: list
+    start: str
+    wall_s: float = 0.0
+
+    @property
+    def worst_rms_m(self) -> float:
+        """Worst RMS over the scenarios in the last trial, m."""
+        return float(np.max(self.rms_m[-1]))
+
+    def to_dict(self) -> dict:
+        return {"controller": self.controller, "start": self.start,
+                "design": self.design.to_dict(), "trials": int(self.rms_m.shape[0] - 1),
+                "rms_m_per_trial": self.rms_m.tolist(), "worst_rms_m": self.worst_rms_m,
+                "nominal_rms_m": float(self.rms_m[-1, 0]), "seeds": list(self.seeds),
+                "scenarios": list(self.scenarios), "wall_s": self.wall_s}
+
+
+def trial_seed(problem_seed: int, trial: int) -> int:
+    """The sensor-noise seed of trial ``trial`` (0: the starting table), from the problem's."""
+    return int(np.random.SeedSequence([int(problem_seed), 4110, int(trial)]).generate_state(1)[0])
+
+
+def inverse_table(problem, context) -> np.ndarray:
+    """The inverse-model feedforward's commands along the reference (V), as a starting table."""
+    from studio.controllers.feedforward import FeedForward
+    from studio.simulate import reference_for_controller
+
+    ff = FeedForward(context)
+    t = problem.time_s()
+    rc = reference_for_controller(problem, ff, t)
+    s, p = ff.init(), ff.param_vector()
+    u = np.empty(len(t))
+    step = ff.function()
+    for k in range(len(t)):
+        uk, s = step(s, rc[k], 0.0, p)
+        u[k] = float(uk)
+    return u
+
+
+class _Trials:
+    """Simulates trials of a table-driven loop on the problem's truth plant, per scenario."""
+
+    def __init__(self, problem, host, scenarios):
+        self.problem, self.host, self.scenarios = problem, host, scenarios
+
+    def run(self, tables, seed):
+        from studio.simulate import simulate
+
+        res = simulate(self.problem, self.host, scenarios=self.scenarios, table_V=tables,
+                       seed=seed)
+        res.require_finite("an ILC trial")
+        return res
+
+
+def _linearised(problem, host, plant, scenarios, tables, seed):
+    """Each scenario's lifted matrix along its trajectory with its table, and the loop data."""
+    from studio.simulate import (ClosedLoop, IOChain, noise_sequences, reference_for_controller,
+                                 with_table)
+
+    io = IOChain.from_problem(problem)
+    loop = ClosedLoop(plant, host, io, problem.Ts_s, quantize="dither")
+    t = problem.time_s()
+    rc = reference_for_controller(problem, host, t)
+    noise, dither = noise_sequences(len(t), io, seed)
+    out = []
+    for s, v in zip(scenarios, tables):
+        r_in = with_table(host, rc, v, 1)
+        pp = plant.param_vector(s)
+        w, _ = loop.run(r_in, noise, dither, pp, host.param_vector())
+        out.append(lifted_jacobian(loop, w[0], r_in, noise, dither, pp, host.param_vector()))
+    return out
+
+
+def _noise_rms(problem) -> float:
+    """What the learning sees of the sensor per sample: noise and ADC rounding, m RMS."""
+    lsb = problem.adc_lsb_m if hasattr(problem, "adc_lsb_m") else 0.0
+    return float(np.hypot(problem.sensor.noise_rms_m, (lsb or 0.0) / np.sqrt(12.0)))
+
+
+def design_ilc(J_design: np.ndarray, J_scen: list, e0: list, trials: int, noise_rms_m: float,
+               Ts_s: float, seed: int = 0, gains=GAINS, cutoffs=Q_CUTOFFS, rhos=RHOS,
+               progress=None) -> ILCDesign:
+    """Choose the learning gain, Q cutoff and regularisation (see the module docstring).
+
+    Parameters
+    ----------
+    J_design : numpy.ndarray, (N, N)
+        The design model's lifted matrix (m/V).
+    J_scen : list of numpy.ndarray
+        Every scenario's lifted matrix (m/V).
+    e0 : list of numpy.ndarray
+        Every scenario's error ``r - x`` of the first trial (m).
+    trials : int
+        Trials the prediction runs.
+    noise_rms_m : float
+        Measurement noise per sample, m RMS.
+    Ts_s : float
+        Control period, s (for the cutoff in Hz).
+
+    Returns
+    -------
+    ILCDesign
+
+    Raises
+    ------
+    DesignError
+        No candidate converges monotonically on every scenario.
+    """
+    m = relative_delay(J_design)
+    n = J_design.shape[0]
+    Jd = J_design[m:, :n - m]
+    Js = [J[m:, :n - m] for J in J_scen]
+    es = [np.asarray(e)[m:] for e in e0]
+    rng = np.random.default_rng(seed)
+    noise = rng.standard_normal((trials, n - m)) * noise_rms_m
+    qs = {c: q_filter_matrix(n - m, c) for c in cutoffs}
+    combos = [(c, g) for c in cutoffs for g in gains]
+    cands = []
+    for rho in rhos:
+        L = learning_filter(Jd, rho)
+        pred = np.zeros((len(combos), len(Js)))
+        for si, (J, e) in enumerate(zip(Js, es)):
+            # every (Q, gain) at once: the lifted iteration of the module docstring from dv = 0
+            dv = np.zeros((n - m, len(combos)))
+            for j in range(trials):
+                step = dv + np.array([g for _, g in combos]) * (
+                    L @ (e[:, None] - J @ dv + noise[j][:, None]))
+                for ci, c in enumerate(cutoffs):
+                    cols = [k for k, (cc, _) in enumerate(combos) if cc == c]
+                    dv[:, cols] = qs[c] @ step[:, cols]
+            pred[:, si] = np.sqrt(np.mean((e[:, None] - J @ dv) ** 2, axis=0))
+        for k, (c, g) in enumerate(combos):
+            cands.append({"gain": g, "q_cutoff": c, "rho_rel": rho,
+                          "predicted_worst_rms_m": float(pred[k].max()),
+                          "predicted_rms_m": pred[k].tolist(), "_L": L})
+    cands.sort(key=lambda d: d["predicted_worst_rms_m"])
+    for d in cands:
+        rad = [_contraction(qs[d["q_cutoff"]], d["gain"], d["_L"], J) for J in Js]
+        d["contraction"] = rad
+        if progress:
+            progress(f"ILC candidate gamma={d['gain']}, Q={d['q_cutoff']}, rho={d['rho_rel']}: "
+                     f"predicted worst {d['predicted_worst_rms_m'] * 1e9:.3f} nm, "
+                     f"contraction {max(rad):.4f}")
+        if max(rad) < 1.0:
+            break
+    else:
+        raise DesignError("no learning gain and Q filter converge monotonically on every "
+                          "scenario; narrow the [variation] or use a feedback controller under "
+                          "the table")
+    listed = [{k: v for k, v in c.items() if not k.startswith("_")} for c in cands]
+    nyq = 0.5 / Ts_s
+    return ILCDesign(gain=d["gain"], q_cutoff=d["q_cutoff"],
+                     q_cutoff_Hz=None if d["q_cutoff"] is None else d["q_cutoff"] * nyq,
+                     rho_rel=d["rho_rel"], shift=m, contraction=d["contraction"],
+                     predicted_rms_m=d["predicted_rms_m"], candidates=listed)
+
+
+def run_ilc(problem, controller: str = "ff", params: dict | None = None, *, trials: int = 10,
+            start: str = "inverse", start_table_V: np.ndarray | None = None,
+            scenarios: list | None = None, seed: int | None = None, design: ILCDesign | None = None,
+            progress=None, **options) -> ILCResult:
+    """Learn each scenario's voltage table over ``trials`` trials.
+
+    Parameters
+    ----------
+    problem : studio.problem.Problem
+    controller : str
+        The feedback under the table: one of :data:`studio.controllers.table.TABLE_HOSTS`
+        (``"ff"``: none, the table alone).
+    params : dict, optional
+        The feedback controller's parameters (a tuned controller's; ``ff_*`` are dropped).
+    trials : int
+        Learning trials after the first (>= 1).
+    start : {"inverse", "optimal", "zero"}
+        The first table: the inverse-model feedforward's commands, ``start_table_V`` (the
+        optimal feedforward's, say), or zero.
+    start_table_V : numpy.ndarray, optional
+        The first table (V) for ``start="optimal"``: ``(N,)`` or ``(S, N)``.
+    scenarios : list of dict, optional
+        Default: ``problem.scenarios()`` (nominal first).
+    seed : int, optional
+        Default: the problem's seed; trial ``j`` uses :func:`trial_seed`.
+    design : ILCDesign, optional
+        A fixed learning law (default: :func:`design_ilc`).
+    progress : callable, optional
+        Called with one line per trial.
+    **options
+        Structural options of the feedback controller (``filter_order=``...).
+
+    Returns
+    -------
+    ILCResult
+    """
+    from studio.simulate import control_context
+
+    t0 = time.perf_counter()
+    if controller not in TABLE_HOSTS:
+        raise DesignError(f"ilc: controller '{controller}' has no set-point path for a table; "
+                          f"use one of {', '.join(TABLE_HOSTS)}")
+    if int(trials) < 1:
+        raise DesignError("ilc: trials must be at least 1")
+    n = len(problem.time_s())
+    if n > MAX_ILC_SAMPLES:
+        raise DesignError(f"ilc: a trial of {n} samples is above MAX_ILC_SAMPLES = "
+                          f"{MAX_ILC_SAMPLES} (the lifted design is dense); shorten "
+                          "[reference] duration_s to a few periods")
+    ctx = control_context(problem)
+    host = with_table_feedforward(controller, ctx, params, **options)
+    scen = list(scenarios if scenarios is not None else problem.scenarios())
+    S = len(scen)
+    base_seed = problem.seed if seed is None else int(seed)
+    if start == "inverse":
+        v0 = inverse_table(problem, ctx)
+    elif start == "optimal":
+        if start_table_V is None:
+            raise DesignError("ilc: start='optimal' needs start_table_V (the optimal voltage)")
+        v0 = np.asarray(start_table_V, float)
+    elif start == "zero":
+        v0 = np.zeros(n)
+    else:
+        raise DesignError(f"ilc: unknown start '{start}'; use inverse, optimal or zero")
+    tables = np.broadcast_to(v0, (S, n)).copy()
+    trial = _Trials(problem, host, scen)
+    seeds = [trial_seed(base_seed, 0)]
+    res = trial.run(tables, seeds[0])
+    rms = [np.sqrt(np.mean((res.x_m - res.r_m) ** 2, axis=1))]
+    if progress:
+        progress(f"ilc trial 0 (start: {start}): worst {rms[0].max() * 1e9:.2f} nm RMS")
+    if design is None:
+        Js = _linearised(problem, host, problem.truth_plant(), scen, tables, seeds[0])
+        Jd = _linearised(problem, host, problem.plant(), [{}], tables[:1], seeds[0])[0]
+        e0 = [res.r_m - res.x_m[i] for i in range(S)]
+        design = design_ilc(Jd, Js, e0, int(trials), _noise_rms(problem), problem.Ts_s,
+                            seed=base_seed, progress=progress)
+    m = design.shift
+    Jd = _linearised(problem, host, problem.plant(), [{}], tables[:1], seeds[0])[0]
+    L = learning_filter(Jd[m:, :n - m], design.rho_rel)
+    Q = q_filter_matrix(n - m, design.q_cutoff)
+    v_start = tables.copy()
+    dv = np.zeros((S, n - m))
+    for j in range(1, int(trials) + 1):
+        e = res.r_m[None, :] - res.y_m   # measured: what the controller sees
+        dv = (dv + design.gain * (e[:, m:] @ L.T)) @ Q.T
+        tables = v_start.copy()
+        tables[:, :n - m] += dv
+        tables[:, n - m:] = tables[:, n - m - 1:n - m]   # never acts within the horizon
+        seeds.append(trial_seed(base_seed, j))
+        res = trial.run(tables, seeds[-1])
+        rms.append(np.sqrt(np.mean((res.x_m - res.r_m) ** 2, axis=1)))
+        if progress:
+            progress(f"ilc trial {j}/{trials}: worst {rms[-1].max() * 1e9:.3f} nm RMS, nominal "
+                     f"{rms[-1][0] * 1e9:.3f} nm")
+    return ILCResult(controller=controller, design=design, rms_m=np.array(rms), tables_V=tables,
+                     last=res, seeds=seeds, scenarios=scen, start=start,
+                     wall_s=time.perf_counter() - t0)
+
+
+def applied_table(problem, u_applied_V) -> np.ndarray:
+    """The table that applies ``u_applied_V`` through the problem's computation delay."""
+    return table_samples(u_applied_V, problem.sensor.delay_samples)
+
+
+def write_trials(directory, result: ILCResult, problem, force: bool = False):
+    """Write an ILC run so that every number can be re-derived from its applied voltage.
+
+    ``DIR/<index>.csv`` per scenario (``t_s,r_m,x_m,y_m,u_V`` of the last trial; ``u_V`` the
+    voltage applied over ``[t_k, t_k + Ts)``), ``DIR/tables.csv`` (``t_s`` and every scenario's
+    next table ``v<index>_V``) and ``DIR/scenarios.json`` (each scenario's parameter overrides,
+    the RMS of every trial, its noise seeds, the learning law and the problem's hash), staged and
+    published at once (:class:`studio.outputs.StagedDirectory`).
+    """
+    import json
+
+    from studio.outputs import StagedDirectory, csv_text, json_safe
+
+    res = result.last
+    with StagedDirectory(directory, force=force, what="ILC trials") as stage:
+        for i in range(len(result.scenarios)):
+            (stage.path / f"{i}.csv").write_text(csv_text(
+                {"t_s": res.t_s, "r_m": res.r_m, "x_m": res.x_m[i], "y_m": res.y_m[i],
+                 "u_V": res.u_V[i]}))
+        cols = {"t_s": res.t_s}
+        cols.update({f"v{i}_V": result.tables_V[i] for i in range(len(result.scenarios))})
+        (stage.path / "tables.csv").write_text(csv_text(cols))
+        doc = {"problem": problem.name, "problem_sha256": getattr(problem, "sha256", None),
+               "controller": "ilc", "base": result.controller, "start": result.start,
+               "trials": int(result.rms_m.shape[0] - 1), "seeds": result.seeds,
+               "design": result.design.to_dict(),
+               "scenarios": [{"index": i, "overrides": s,
+                              "rms_m": float(result.rms_m[-1, i]),
+                              "rms_m_per_trial": result.rms_m[:, i].tolist()}
+                             for i, s in enumerate(result.scenarios)],
+               "worst_rms_m": result.worst_rms_m}
+        (stage.path / "scenarios.json").write_text(json.dumps(json_safe(doc), indent=2) + "\n")
+        stage.publish()
+    return directory

@@ -1,0 +1,120 @@
+"""Iterative learning control (studio/learning/ilc.py, lifted.py), checked against CasADi's own
+Jacobian, dense linear algebra and an open-loop replay of the written voltages."""
+
+import json
+import tomllib
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from studio.controllers.table import with_table_feedforward
+from studio.learning.ilc import (ILCDesign, _contraction, design_ilc, learning_filter,
+                                 q_filter_matrix, run_ilc, write_trials)
+from studio.learning.lifted import lifted_jacobian, relative_delay
+from studio.problem import parse_problem
+from studio.simulate import (ClosedLoop, IOChain, control_context, noise_sequences,
+                             reference_for_controller, simulate)
+
+
+def _scan(duration_s=0.01, scenarios=True):
+    with open("problems/scan.toml", "rb") as fh:
+        data = tomllib.load(fh)
+    data["reference"]["duration_s"] = duration_s
+    if not scenarios:
+        data.pop("variation")
+    return parse_problem(data, "problems/scan.toml")
+
+
+@pytest.fixture(scope="module")
+def scan():
+    return _scan()
+
+
+def test_lifted_jacobian_equals_casadi_jacobian_of_the_horizon(scan):
+    host = with_table_feedforward("ff-pid", control_context(scan),
+                                  {"kp_V_per_m": 2e5, "ti_s": 2e-4, "td_s": 0.0})
+    io = IOChain.from_problem(scan)
+    plant = scan.plant()
+    loop = ClosedLoop(plant, host, io, scan.Ts_s, quantize="dither")
+    n = 120
+    t = scan.time_s()[:n]
+    rc = reference_for_controller(scan, host, t)
+    noise, dither = noise_sequences(n, io, 3)
+    v = 20 + 10 * np.sin(np.linspace(0, 3, n))
+    r_in = np.vstack([rc, v])
+    pp, pc = plant.param_vector({"T_N_per_V": 10.2}), host.param_vector()
+    w, _ = loop.run(r_in, noise, dither, pp, pc)
+    J = lifted_jacobian(loop, w[0], r_in, noise, dither, pp, pc)
+    F = loop.horizon_function(n)
+    V = ca.MX.sym("v", 1, n)
+    out = F(loop.initial_state(), ca.vertcat(ca.DM(rc).T, V), ca.DM(noise).T, ca.DM(dither),
+            ca.DM(pp), ca.DM(pc))[1]
+    ref = np.array(ca.Function("j", [V], [ca.jacobian(out[0, :], V)])(v))
+    np.testing.assert_allclose(J, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
+    assert relative_delay(J) == 2   # one sample of computation delay, then the hold
+
+
+def test_contraction_estimate_equals_the_dense_norm():
+    rng = np.random.default_rng(0)
+    n = 80
+    J = np.tril(rng.standard_normal((n, n))) + 5 * np.eye(n)
+    Js = J * 1.04 + 0.01 * np.tril(rng.standard_normal((n, n)))
+    L = learning_filter(J, 1e-4)
+    Q = q_filter_matrix(n, 0.5)
+    dense = np.linalg.norm(Q @ (np.eye(n) - 0.7 * L @ Js), 2)
+    assert _contraction(Q, 0.7, L, Js) == pytest.approx(dense, rel=1e-5)
+
+
+def test_q_filter_is_zero_phase_low_pass():
+    n = 400
+    Q = q_filter_matrix(n, 0.2)
+    k = np.arange(n)
+    slow, fast = np.sin(2 * np.pi * 0.01 * k), np.sin(2 * np.pi * 0.45 * k)
+    mid = slice(50, 350)
+    np.testing.assert_allclose((Q @ slow)[mid], slow[mid], atol=2e-3)   # no lag, no loss
+    assert np.max(np.abs((Q @ fast)[mid])) < 1e-2
+
+
+def test_design_is_monotonic_on_every_scenario_and_learning_converges(scan, tmp_path):
+    sc = scan.scenarios()
+    sc = [sc[0], sc[1], sc[-1]]
+    res = run_ilc(scan, "ff", trials=4, scenarios=sc)
+    d = res.design
+    assert max(d.contraction) < 1
+    # every trial lowers the worst error down to the causal floor: the stage starts at rest and
+    # the first command moves it only from sample `shift` on, so x = 0 before that whatever the
+    # table (the reference rises from t = 0)
+    worst = res.rms_m.max(axis=1)
+    r = res.last.r_m
+    floor = np.sqrt(np.sum(r[:d.shift] ** 2) / r.size)
+    assert d.shift == 2 and worst[0] > 2 * floor
+    assert floor <= worst[-1] < 1.1 * floor
+    assert np.all(np.diff(worst[:3]) < 0)
+    # the written trials re-derive: the applied voltage replayed open loop gives x, and x - r
+    # gives the RMS of scenarios.json
+    write_trials(tmp_path / "ilc", res, scan)
+    doc = json.loads((tmp_path / "ilc" / "scenarios.json").read_text())
+    from studio.controllers.open_loop import OpenLoopVoltage
+    from studio.outputs import read_csv
+
+    for i, s in enumerate(sc):
+        rows = read_csv(tmp_path / "ilc" / f"{i}.csv")
+        e = rows["x_m"] - rows["r_m"]
+        assert np.sqrt(np.mean(e ** 2)) == pytest.approx(doc["scenarios"][i]["rms_m"], rel=1e-12)
+        io = IOChain.direct()
+        rep = simulate(scan, OpenLoopVoltage(control_context(scan, io)), io=io,
+                       r_ctrl=rows["u_V"], scenarios=[s])
+        np.testing.assert_allclose(rep.x_m[0], rows["x_m"], rtol=0, atol=1e-11)
+
+
+def test_fixed_design_and_refusals(scan):
+    from studio.errors import DesignError
+
+    d = ILCDesign(gain=0.5, q_cutoff=None, q_cutoff_Hz=None, rho_rel=1e-4, shift=2)
+    res = run_ilc(scan, "ff", trials=2, scenarios=[{}], design=d)
+    assert res.rms_m.shape == (3, 1) and res.rms_m[2, 0] < res.rms_m[0, 0]
+    with pytest.raises(DesignError, match="no set-point path"):
+        run_ilc(scan, "mimc", trials=1)
+    with pytest.raises(DesignError, match="trials"):
+        run_ilc(scan, "ff", trials=0)
