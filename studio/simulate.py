@@ -38,6 +38,7 @@ import casadi as ca
 import numpy as np
 
 from studio.controllers.base import ControlContext, Controller
+from studio.controllers.table import with_table
 from studio.numerics.compile import CompileError, compile_function
 from studio.numerics.horizon import (chunked_horizon, horizon, map_scenarios, run_segmented,
                                      segment_steps, unrolled)
@@ -351,11 +352,8 @@ class ClosedLoop:
         return f if n_scenarios == 1 else map_scenarios(f, n_scenarios)
 
     def _reference_rows(self, r_ctrl_m, S: int) -> np.ndarray:
-        """The ``r`` input of ``S`` scenarios side by side, ``(n_reference, S * N)``.
-
-        ``r_ctrl_m`` is ``(N,)`` (one reference row, shared), ``(n_reference, N)`` (shared) or
-        ``(S, n_reference, N)`` (a table voltage per scenario, say).
-        """
+        """The ``r`` input of ``S`` scenarios side by side, ``(n_reference, S * N)``, from
+        ``(N,)`` or ``(n_reference, N)`` (shared) or ``(S, n_reference, N)`` (per scenario)."""
         nr = self.controller.n_reference
         r = np.asarray(r_ctrl_m, float)
         if r.ndim == 1:
@@ -495,26 +493,6 @@ def reference_for_controller(problem, controller: Controller, t_s: np.ndarray) -
     Ts = problem.Ts_s
     t_ext = t_s + P * Ts
     return problem.reference_m(t_ext)
-
-
-def with_table(controller: Controller, rc: np.ndarray, table_V, n_scenarios: int) -> np.ndarray:
-    """The ``r`` input of ``controller``: the reference row ``rc`` (N,), with the voltage table
-    ``table_V`` ((N,) or (n_scenarios, N), V) as a second row when the controller takes one."""
-    if controller.n_reference == 1:
-        if table_V is not None:
-            raise ValueError(f"controller '{controller.name}' takes no voltage table")
-        return rc
-    if table_V is None:
-        raise ValueError(f"controller '{controller.name}' needs its voltage table (table_V)")
-    v = np.asarray(table_V, float)
-    rc = np.asarray(rc, float)
-    if v.shape[-1] != rc.shape[-1] or v.ndim not in (1, 2) or (
-            v.ndim == 2 and v.shape[0] != n_scenarios):
-        raise ValueError(f"voltage table of shape {v.shape} for {n_scenarios} scenario(s) of "
-                         f"{rc.shape[-1]} samples")
-    if v.ndim == 1:
-        return np.vstack([rc, v])
-    return np.stack([np.vstack([rc, vi]) for vi in v])
 
 
 def noise_sequences(n: int, io: IOChain, seed: int) -> tuple[np.ndarray, np.ndarray]:

@@ -41,6 +41,18 @@ FILTER_ORDER = ("imc", "imc2dof", "imc2dof-filter", "mimc")
 FILTER_SHAPE = ("imc", "imc2dof")
 
 
+#: controllers whose set-point path (a ``feedforward=`` slot) a table can take, and how to build
+#: each with one: registry name -> (registry name of the host, its structural options)
+TABLE_HOSTS: dict[str, tuple[str, dict]] = {
+    "ff": ("table", {}),
+    "ff-pid": ("ff-pid", {}),
+    "pid": ("ff-pid", {}),
+    "imc": ("imc", {}),
+    "imc2dof": ("imc", {}),
+    "fuzzy": ("fuzzy", {}),
+}
+
+
 def controller_class(name: str) -> type:
     """The class registered as ``name``.
 
@@ -128,3 +140,55 @@ def build_controller(problem, name: str, params: dict | None = None, **options) 
                               "reference is not periodic (use sine, triangle or rectified_sine)")
         options["period_s"] = period
     return make_controller(name, control_context(problem), params, **options)
+
+
+def _host(controller: Controller) -> Controller:
+    """Mark ``controller`` as taking the table's two reference rows."""
+    controller.n_reference = 2
+    controller._fun = None
+    return controller
+
+
+def with_table_feedforward(name: str, context: ControlContext, params: dict | None = None,
+                           **options) -> Controller:
+    """The controller ``name`` with a voltage table as its set-point path.
+
+    Parameters
+    ----------
+    name : str
+        One of :data:`TABLE_HOSTS` (``"ff"`` gives the table alone).
+    context : ControlContext
+    params : dict, optional
+        The feedback part's parameters; the inverse model's ``ff_*`` parameters of a tuned
+        controller are dropped (the table replaces that model).
+    **options
+        The host's structural options (``filter_order=`` for ``imc``/``imc2dof``, ...).
+
+    Returns
+    -------
+    Controller
+        With ``n_reference = 2``; its name is ``"<name>+table"`` spelled ``<name>-table``.
+
+    Raises
+    ------
+    DesignError
+        A controller without a set-point path (``mimc``, ``imc2dof-filter``, ...).
+    """
+    from studio.controllers.table import TableFeedForward
+
+    if name not in TABLE_HOSTS:
+        raise DesignError(f"controller '{name}' has no set-point path a voltage table can take; "
+                          f"use one of {', '.join(TABLE_HOSTS)}")
+    host, extra = TABLE_HOSTS[name]
+    table = TableFeedForward(context)
+    if host == "table":
+        return table
+    own = {k: v for k, v in (params or {}).items() if not k.startswith("ff_")}
+    opts = dict(extra, **options)
+    opts.pop("feedforward", None)
+    if host == "ff-pid":
+        opts.pop("with_feedforward", None)
+    ctrl = make_controller(host, context, own or None, feedforward=table, **opts)
+    ctrl.name = f"{name}-table"
+    ctrl.options = {k: v for k, v in opts.items()}
+    return _host(ctrl)

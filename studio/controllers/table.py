@@ -12,27 +12,16 @@ controller's reference input (:func:`studio.simulate.with_table`); in the genera
 Alone it plays the table back (saturated); in the feedforward slot of a feedback controller
 (``ff-pid``, ``pid``, ``imc``, ``imc2dof``, ``fuzzy``) it replaces the inverse-model feedforward:
 the feedback corrects around the table's voltage exactly as it corrects around the inverse
-model's (:func:`with_table_feedforward`).
+model's (:func:`studio.controllers.registry.with_table_feedforward`).
 """
 
 from __future__ import annotations
 
 import casadi as ca
+import numpy as np
 
 from studio.controllers.base import ControlContext, Controller, saturate
 from studio.errors import DesignError
-
-#: controllers whose set-point path (a ``feedforward=`` slot) a table can take, and how to build
-#: each with one: registry name -> (registry name of the host, its structural options)
-TABLE_HOSTS: dict[str, tuple[str, dict]] = {
-    "ff": ("table", {}),
-    "ff-pid": ("ff-pid", {}),
-    "pid": ("ff-pid", {}),
-    "imc": ("imc", {}),
-    "imc2dof": ("imc", {}),
-    "fuzzy": ("fuzzy", {}),
-}
-
 
 class TableFeedForward(Controller):
     """Plays back a voltage table: ``u_k = sat(v_k)``, ``v_k`` the second row of ``r`` (V).
@@ -63,56 +52,24 @@ class TableFeedForward(Controller):
         return saturate(r[1], self.context.u_min_V, self.context.u_max_V), state
 
 
-def _host(controller: Controller) -> Controller:
-    """Mark ``controller`` as taking the table's two reference rows."""
-    controller.n_reference = 2
-    controller._fun = None
-    return controller
-
-
-def with_table_feedforward(name: str, context: ControlContext, params: dict | None = None,
-                           **options) -> Controller:
-    """The controller ``name`` with a voltage table as its set-point path.
-
-    Parameters
-    ----------
-    name : str
-        One of :data:`TABLE_HOSTS` (``"ff"`` gives the table alone).
-    context : ControlContext
-    params : dict, optional
-        The feedback part's parameters; the inverse model's ``ff_*`` parameters of a tuned
-        controller are dropped (the table replaces that model).
-    **options
-        The host's structural options (``filter_order=`` for ``imc``/``imc2dof``, ...).
-
-    Returns
-    -------
-    Controller
-        With ``n_reference = 2``; its name is ``"<name>+table"`` spelled ``<name>-table``.
-
-    Raises
-    ------
-    DesignError
-        A controller without a set-point path (``mimc``, ``imc2dof-filter``, ...).
-    """
-    from studio.controllers.registry import make_controller
-
-    if name not in TABLE_HOSTS:
-        raise DesignError(f"controller '{name}' has no set-point path a voltage table can take; "
-                          f"use one of {', '.join(TABLE_HOSTS)}")
-    host, extra = TABLE_HOSTS[name]
-    table = TableFeedForward(context)
-    if host == "table":
-        return table
-    own = {k: v for k, v in (params or {}).items() if not k.startswith("ff_")}
-    opts = dict(extra, **options)
-    opts.pop("feedforward", None)
-    if host == "ff-pid":
-        opts.pop("with_feedforward", None)
-    ctrl = make_controller(host, context, own or None, feedforward=table, **opts)
-    ctrl.name = f"{name}-table"
-    ctrl.options = {k: v for k, v in opts.items()}
-    return _host(ctrl)
+def with_table(controller: Controller, rc, table_V, n_scenarios: int) -> "np.ndarray":
+    """The ``r`` input of ``controller``: the reference row ``rc`` (N,), with the voltage table
+    ``table_V`` ((N,) or (n_scenarios, N), V) as a second row when the controller takes one."""
+    if controller.n_reference == 1:
+        if table_V is not None:
+            raise ValueError(f"controller '{controller.name}' takes no voltage table")
+        return rc
+    if table_V is None:
+        raise ValueError(f"controller '{controller.name}' needs its voltage table (table_V)")
+    v = np.asarray(table_V, float)
+    rc = np.asarray(rc, float)
+    if v.shape[-1] != rc.shape[-1] or v.ndim not in (1, 2) or (
+            v.ndim == 2 and v.shape[0] != n_scenarios):
+        raise ValueError(f"voltage table of shape {v.shape} for {n_scenarios} scenario(s) of "
+                         f"{rc.shape[-1]} samples")
+    if v.ndim == 1:
+        return np.vstack([rc, v])
+    return np.stack([np.vstack([rc, vi]) for vi in v])
 
 
 def table_samples(u_applied_V, delay_samples: int):

@@ -29,7 +29,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from studio.controllers.table import TABLE_HOSTS, table_samples, with_table_feedforward
+from studio.controllers.registry import TABLE_HOSTS, with_table_feedforward
+from studio.controllers.table import table_samples
 from studio.errors import DesignError
 from studio.learning.lifted import lifted_jacobian, relative_delay
 

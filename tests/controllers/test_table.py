@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from studio.controllers.registry import build_controller
-from studio.controllers.table import (TABLE_HOSTS, TableFeedForward, table_samples,
-                                      with_table_feedforward)
+from studio.controllers.registry import TABLE_HOSTS, with_table_feedforward
+from studio.controllers.table import TableFeedForward, table_samples
 from studio.errors import DesignError
 from studio.problem import load_problem
 from studio.simulate import control_context, simulate
