@@ -240,7 +240,7 @@ class DampedTracking(Controller):
     """
 
     name = "damped-pi"
-    option_domains = {"with_feedforward": Flag()}
+    option_domains = {"with_feedforward": Flag(), "zeta_f": POSITIVE}
 
     def __init__(self, context: ControlContext, params: dict | None = None,
                  with_feedforward: bool = True, feedforward: FeedForward | None = None,

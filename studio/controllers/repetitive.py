@@ -157,7 +157,7 @@ class RepetitiveController(Controller):
 
     name = "rc"
     option_domains = {"lead_samples": Integer(0, 64), "q_sections": Integer(0, 32),
-                      "max_delay_samples": Integer(2, 1 << 20)}
+                      "max_delay_samples": Integer(2, 1 << 20), "period_s": POSITIVE}
 
     def __init__(self, context: ControlContext, params: dict | None = None, *,
                  period_s: float | None = None, lead_samples: int = 2, q_sections: int = 1,

@@ -279,7 +279,7 @@ def test_option_domains_are_constructor_keywords():
     for name in CONTROLLERS:
         cls = controller_class(name)
         accepted = set(inspect.signature(cls.__init__).parameters) - {
-            "self", "context", "params", "feedforward"}
+            "self", "context", "params", "feedforward", "base"}  # objects: never recorded
         mapped = {"filter_order"} if name == "imc2dof-filter" else set()  # by make_controller
         assert set(cls.option_domains) == accepted | mapped, name
 
