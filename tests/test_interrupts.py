@@ -210,7 +210,7 @@ def _long_problem(tmp_path: Path, duration_s: float) -> Path:
 
 @pytest.mark.slow
 def test_ctrl_c_is_seen_within_seconds_in_a_long_simulation(tmp_path):
-    """A 20 s horizon of five scenarios: the closed loop and its reference replay were one
+    """A 40 s horizon of five scenarios: the closed loop and its reference replay were one
     CasADi call each (2 s and 8 s), during which Ctrl-C waited.  A short run first compiles
     the same functions, so that the signals fall in the evaluation, not in a compile."""
     cache = tmp_path / "cache"
@@ -220,13 +220,20 @@ def test_ctrl_c_is_seen_within_seconds_in_a_long_simulation(tmp_path):
     subprocess.run(STUDIO + ["simulate", "-p", str(_long_problem(tmp_path, 1.5)), "--scenarios"],
                    cwd=ROOT, env=env, check=True, capture_output=True, timeout=300)
     print(f"warm-up {time.monotonic() - t0:.1f} s")
-    problem = _long_problem(tmp_path, 20.0)
+    problem = _long_problem(tmp_path, 40.0)
+    # the signals fall at fractions of a measured whole run (the loop's call, then the replay's),
+    # so that a faster or slower machine still signals during the work
+    t0 = time.monotonic()
+    subprocess.run(STUDIO + ["simulate", "-p", str(problem), "--scenarios"],
+                   cwd=ROOT, env=env, check=True, capture_output=True, timeout=300)
+    whole = time.monotonic() - t0
+    print(f"whole run {whole:.1f} s")
     out = tmp_path / "out" / "long.csv"
     out.parent.mkdir()
     out.write_text("t_s,u_V,x_m\n")
     before = _tree(out)
     latencies = []
-    for i, at in enumerate((3.5, 6.5)):  # s after the start: in the loop's and the replay's call
+    for i, at in enumerate((0.4 * whole, 0.75 * whole)):
         t0 = time.monotonic()
         run_dir = tmp_path / f"run{i}"
         run_dir.mkdir()
