@@ -38,7 +38,7 @@ import numpy as np
 from studio.controllers.base import ControlContext, Controller, saturate
 from studio.controllers.discrete import df2t_step, tustin
 from studio.controllers.domains import FINITE, POSITIVE, Domain, Flag
-from studio.controllers.feedforward import FeedForward
+from studio.controllers.feedforward import FeedForward, set_point
 from studio.errors import DesignError
 
 #: Parameter names of the feedback part, in the order of the parameter vector.
@@ -329,12 +329,7 @@ class DampedTracking(Controller):
         ctx = self.context
         h = ctx.Ts_s
         nf = self.n_ff_state
-        if self.feedforward is not None:
-            ff = self.feedforward
-            p_ff = ca.vertcat(*[self.p(p, f"ff_{k}") for k in ff.param_names])
-            u_ff, ff_next, r_now = ff.inverse(state[:nf], r, p_ff)
-        else:
-            u_ff, ff_next, r_now = 0, ca.SX(0, 1), r
+        u_ff, ff_next, r_now = set_point(self, state, r, p)
         kd, fd, zd, kp, ti, tt = (self.p(p, k) for k in DAMPING_PARAM_NAMES)
         e = r_now - y
         b, a = filter_coefficients(fd, zd, h)

@@ -297,3 +297,25 @@ class FeedForward(Controller):
     def _build(self, state, r, y, p):
         u, state_next, _ = self.inverse(state, r, p)
         return saturate(u, self.context.u_min_V, self.context.u_max_V), state_next
+
+
+def set_point(host: Controller, state, r, p):
+    """The set-point path of a feedback controller ``host`` inside its ``_build``.
+
+    ``host.feedforward`` (an object with ``inverse``, or None) takes the first
+    ``host.feedforward.n_state`` entries of ``state`` and its parameters as the host's ``ff_*``.
+
+    Returns
+    -------
+    u_ff : casadi.SX or 0
+        The unsaturated feedforward voltage, V (0 without a feedforward).
+    ff_next : casadi.SX
+        The feedforward's next state (empty without one).
+    r_now : casadi.SX
+        ``r(t_k)``, the reference aligned with the measurement, m (``r`` without a feedforward).
+    """
+    ff = host.feedforward
+    if ff is None:
+        return 0, ca.SX(0, 1), r
+    p_ff = ca.vertcat(*[host.p(p, f"ff_{k}") for k in ff.param_names])
+    return ff.inverse(state[:ff.n_state], r, p_ff)

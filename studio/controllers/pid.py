@@ -38,7 +38,7 @@ import numpy as np
 
 from studio.controllers.base import ControlContext, Controller, saturate
 from studio.controllers.domains import NONNEGATIVE, Choice, Domain, Flag
-from studio.controllers.feedforward import FeedForward
+from studio.controllers.feedforward import FeedForward, set_point
 from studio.errors import DesignError
 
 #: PID parameter names (SI units in the names) in the order of the parameter vector.
@@ -165,12 +165,7 @@ class FeedForwardPID(Controller):
         ctx = self.context
         h = ctx.Ts_s
         nf = self.n_ff_state
-        if self.feedforward is not None:
-            ff = self.feedforward
-            p_ff = ca.vertcat(*[self.p(p, f"ff_{k}") for k in ff.param_names])
-            u_ff, ff_next, r_now = ff.inverse(state[:nf], r, p_ff)
-        else:
-            u_ff, ff_next, r_now = 0, ca.SX(0, 1), r
+        u_ff, ff_next, r_now = set_point(self, state, r, p)
         e_prev, y_prev, d_prev, acc = state[nf], state[nf + 1], state[nf + 2], state[nf + 3]
         kp, ti, td, tt, n = (self.p(p, k) for k in PID_PARAM_NAMES)
 
