@@ -12,7 +12,7 @@ from studio.limits import MAX_TRIALS, MAX_WORKERS
 from studio.outputs import write_text
 
 from studio.controllers.registry import DESIGNABLE as CONTROLLER_NAMES
-from studio.controllers.registry import FILTER_ORDER
+from studio.controllers.registry import FILTER_ORDER, TABLE_HOSTS
 
 
 def add_parser(sub):
@@ -46,7 +46,7 @@ def add_parser(sub):
                    help="write the tuned parameters (JSON) for simulate/compare/codegen")
     p.add_argument("--trials", type=count_type(MAX_TRIALS, "MAX_TRIALS"), default=10, metavar="N",
                    help="ilc: learning trials after the first (default 10)")
-    p.add_argument("--base", default="ff", metavar="NAME",
+    p.add_argument("--base", default="ff", metavar="NAME", choices=tuple(TABLE_HOSTS),
                    help="ilc: the feedback under the table: ff (none, default), ff-pid, pid, "
                         "imc, imc2dof, fuzzy (their default parameters)")
     add_force(p)

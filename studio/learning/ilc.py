@@ -217,8 +217,9 @@ def _linearised(problem, host, plant, scenarios, tables, seed):
 
 def _noise_rms(problem) -> float:
     """What the learning sees of the sensor per sample: noise and ADC rounding, m RMS."""
-    lsb = problem.adc_lsb_m if hasattr(problem, "adc_lsb_m") else 0.0
-    return float(np.hypot(problem.sensor.noise_rms_m, (lsb or 0.0) / np.sqrt(12.0)))
+    sensor = problem.sensor
+    lsb = 0.0 if sensor.ideal else sensor.adc_lsb_m
+    return float(np.hypot(sensor.noise_rms_m, lsb / np.sqrt(12.0)))
 
 
 def design_ilc(J_design: np.ndarray, J_scen: list, e0: list, trials: int, noise_rms_m: float,
@@ -370,14 +371,13 @@ def run_ilc(problem, controller: str = "ff", params: dict | None = None, *, tria
     rms = [np.sqrt(np.mean((res.x_m - res.r_m) ** 2, axis=1))]
     if progress:
         progress(f"ilc trial 0 (start: {start}): worst {rms[0].max() * 1e9:.2f} nm RMS")
+    Jd = _linearised(problem, host, problem.plant(), [{}], tables[:1], seeds[0])[0]
     if design is None:
         Js = _linearised(problem, host, problem.truth_plant(), scen, tables, seeds[0])
-        Jd = _linearised(problem, host, problem.plant(), [{}], tables[:1], seeds[0])[0]
         e0 = [res.r_m - res.x_m[i] for i in range(S)]
         design = design_ilc(Jd, Js, e0, int(trials), _noise_rms(problem), problem.Ts_s,
                             seed=base_seed, progress=progress)
     m = design.shift
-    Jd = _linearised(problem, host, problem.plant(), [{}], tables[:1], seeds[0])[0]
     L = learning_filter(Jd[m:, :n - m], design.rho_rel)
     Q = q_filter_matrix(n - m, design.q_cutoff)
     v_start = tables.copy()
