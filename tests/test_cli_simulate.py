@@ -394,3 +394,35 @@ def test_simulate_controller_errors_are_one_line(argv, needle, capsys):
     assert main(["simulate", "--problem", problem, *argv]) == 2
     err = capsys.readouterr().err.strip()
     assert needle in err and "\n" not in err and "Traceback" not in err
+
+
+def test_scenarios_out_dir_re_derives_every_corner(tmp_path):
+    """``--controller --scenarios --out DIR``: one CSV per scenario; each corner's applied voltage
+    replayed open loop on its own plant gives its x, and x - r its RMS in scenarios.json."""
+    import json
+
+    from studio.controllers.open_loop import OpenLoopVoltage
+    from studio.outputs import read_csv
+    from studio.problem import load_problem
+    from studio.simulate import IOChain, control_context, simulate
+
+    out = tmp_path / "runs"
+    assert main(["simulate", "--problem", "problems/scan.toml", "--controller", "ff",
+                 "--scenarios", "--out", str(out)]) == 0
+    doc = json.loads((out / "scenarios.json").read_text())
+    problem = load_problem("problems/scan.toml")
+    assert [s["overrides"] for s in doc["scenarios"]] == problem.scenarios()
+    io = IOChain.direct()
+    for rec in doc["scenarios"][::4]:
+        rows = read_csv(out / rec["file"])
+        e = rows["x_m"] - rows["r_m"]
+        assert np.sqrt(np.mean(e ** 2)) == pytest.approx(rec["rms_m"], rel=1e-12)
+        rep = simulate(problem, OpenLoopVoltage(control_context(problem, io)), io=io,
+                       r_ctrl=rows["u_V"], scenarios=[rec["overrides"]])
+        d = rep.x_m[0] - rows["x_m"]
+        assert np.sqrt(np.mean(d ** 2)) < 2 * problem.simulation.tolerance_m
+    assert doc["worst_rms_m"] == max(s["rms_m"] for s in doc["scenarios"])
+    before = (out / "0.csv").read_bytes()
+    assert main(["simulate", "--problem", "problems/scan.toml", "--controller", "ff",
+                 "--scenarios", "--out", str(out)]) == 2
+    assert (out / "0.csv").read_bytes() == before

@@ -304,7 +304,8 @@ def add_parser(sub):
                    help="write t_s,u_V,x_m (true position; row 0 = initial state)")
     p.add_argument("--controller", default=None, metavar="NAME",
                    help="closed loop with this controller (ff, ff-pid, pid, imc, imc2dof, mimc, "
-                        "fuzzy); --out then writes t_s,r_m,x_m,y_m,u_V")
+                        "fuzzy); --out then writes t_s,r_m,x_m,y_m,u_V, and with --scenarios "
+                        "--out is a directory: <index>.csv per scenario and scenarios.json")
     p.add_argument("--params", default=None, metavar="FILE",
                    help="tuned parameters (JSON from 'studio tune --out'); default: the "
                         "controller's defaults")
@@ -326,7 +327,15 @@ def run(args) -> int:
     from studio.cli import emit_json
 
     problem = load(args)
-    out = check_out_file(args.out, args.force) if args.out else None  # before the work
+    per_scenario = bool(args.out and args.controller and args.scenarios)
+    out = None
+    if per_scenario:   # a directory of every scenario's run
+        from studio.outputs import check_target
+
+        check_target(args.out, args.force, "scenario runs")
+        out = args.out
+    elif args.out:
+        out = check_out_file(args.out, args.force)  # before the work
     voltage = None
     if args.voltage:
         voltage = read_voltage(args.voltage, problem.actuator.u_min_V, problem.actuator.u_max_V)
@@ -344,7 +353,14 @@ def run(args) -> int:
     summary = simulation_summary(result, problem, with_reference=voltage is None)
     summary["voltage_file"] = voltage.path if voltage else None
     if out is not None:
-        if controller is not None:
+        if per_scenario:
+            from studio.scenario_runs import write_scenario_runs
+
+            write_scenario_runs(out, result, problem, force=args.force, document={
+                "params": dict(controller.params),
+                "options": dict(getattr(controller, "options", None) or {}),
+                "params_file": args.params})
+        elif controller is not None:
             write_closed_loop(out, result, force=args.force)
         else:
             write_trajectory(out, result, force=args.force)

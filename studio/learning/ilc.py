@@ -405,36 +405,19 @@ def applied_table(problem, u_applied_V) -> np.ndarray:
 
 
 def write_trials(directory, result: ILCResult, problem, force: bool = False):
-    """Write an ILC run so that every number can be re-derived from its applied voltage.
-
-    ``DIR/<index>.csv`` per scenario (``t_s,r_m,x_m,y_m,u_V`` of the last trial; ``u_V`` the
-    voltage applied over ``[t_k, t_k + Ts)``), ``DIR/tables.csv`` (``t_s`` and every scenario's
-    next table ``v<index>_V``) and ``DIR/scenarios.json`` (each scenario's parameter overrides,
-    the RMS of every trial, its noise seeds, the learning law and the problem's hash), staged and
-    published at once (:class:`studio.outputs.StagedDirectory`).
-    """
-    import json
-
-    from studio.outputs import StagedDirectory, csv_text, json_safe
+    """Write an ILC run so that every number can be re-derived from its applied voltage
+    (:func:`studio.scenario_runs.write_scenario_runs`): ``DIR/<index>.csv`` of the last trial,
+    ``DIR/tables.csv`` (``t_s`` and every scenario's next table ``v<index>_V``) and
+    ``DIR/scenarios.json`` with the RMS of every trial, the noise seeds and the learning law."""
+    from studio.scenario_runs import write_scenario_runs
 
     res = result.last
-    with StagedDirectory(directory, force=force, what="ILC trials") as stage:
-        for i in range(len(result.scenarios)):
-            (stage.path / f"{i}.csv").write_text(csv_text(
-                {"t_s": res.t_s, "r_m": res.r_m, "x_m": res.x_m[i], "y_m": res.y_m[i],
-                 "u_V": res.u_V[i]}))
-        cols = {"t_s": res.t_s}
-        cols.update({f"v{i}_V": result.tables_V[i] for i in range(len(result.scenarios))})
-        (stage.path / "tables.csv").write_text(csv_text(cols))
-        doc = {"problem": problem.name, "problem_sha256": getattr(problem, "sha256", None),
-               "controller": "ilc", "base": result.controller, "start": result.start,
-               "trials": int(result.rms_m.shape[0] - 1), "seeds": result.seeds,
-               "design": result.design.to_dict(),
-               "scenarios": [{"index": i, "overrides": s,
-                              "rms_m": float(result.rms_m[-1, i]),
-                              "rms_m_per_trial": result.rms_m[:, i].tolist()}
-                             for i, s in enumerate(result.scenarios)],
-               "worst_rms_m": result.worst_rms_m}
-        (stage.path / "scenarios.json").write_text(json.dumps(json_safe(doc), indent=2) + "\n")
-        stage.publish()
-    return directory
+    tables = {"t_s": res.t_s}
+    tables.update({f"v{i}_V": result.tables_V[i] for i in range(len(result.scenarios))})
+    doc = {"controller": "ilc", "base": result.controller, "start": result.start,
+           "trials": int(result.rms_m.shape[0] - 1), "seeds": result.seeds,
+           "design": result.design.to_dict()}
+    per = [{"rms_m_per_trial": result.rms_m[:, i].tolist()}
+           for i in range(len(result.scenarios))]
+    return write_scenario_runs(directory, res, problem, document=doc, per_scenario=per,
+                               extra_csv={"tables.csv": tables}, force=force, what="ILC trials")
