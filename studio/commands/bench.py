@@ -26,6 +26,7 @@ DELEGATES = {
     "boucwen": ("studio.bench.boucwen", "run_bench_boucwen"),
     "tune": ("studio.bench.tune", "run_bench_tune"),
     "codegen": ("studio.bench.codegen", "run_bench_codegen"),
+    "scan": ("studio.bench.scan", "run_bench_scan"),
 }
 
 DEFAULT_DIR = Path("results") / "bench"
@@ -62,7 +63,8 @@ def _add_delegate(sub, name, help_text):
 def add_parser(subparsers):
     p = subparsers.add_parser("bench", help="benchmarks against peer tools (JSON results)",
                               description="Benchmarks: sim (the studio's simulation against "
-                                          "python-control), identify, boucwen, tune, codegen.")
+                                          "python-control), identify, boucwen, tune, codegen, "
+                                          "scan.")
     sub = p.add_subparsers(dest="bench", metavar="BENCH")
     s = sub.add_parser("sim", help="closed-loop benchmark simulation vs python-control",
                        description="The thesis benchmark simulated by the studio (one "
@@ -93,7 +95,9 @@ def add_parser(subparsers):
     helps = {"identify": "least squares vs PSO and pyswarms on the same record",
              "boucwen": "the Bouc-Wen hysteretic benchmark (Noel and Schoukens)",
              "tune": "robust tuning benchmark",
-             "codegen": "instructions per step of the exported C"}
+             "codegen": "instructions per step of the exported C",
+             "scan": "fast periodic scan: ilc and rc against fixed-structure loops "
+                     "(--max-iter: ILC trials)"}
     for name in DELEGATES:
         _add_delegate(sub, name, helps[name])
     p.set_defaults(func=_no_bench)

@@ -1,0 +1,122 @@
+"""``studio bench scan``: the fast periodic scan, learning against fixed-structure loops.
+
+On ``problems/scan.toml`` (the P-841-class stage, a 100 Hz triangle from rest, +-5 % corners on
+gain, stiffness and b1) the same run measures the fixed-structure loops the studio designs
+without tuning (the inverse feedforward ``ff``, the damped tracking loop ``damped-pi``), the
+tuned repetitive controller ``rc`` and ``ilc`` after ``trials`` trials, each over every
+scenario.  Targets (from the fast-scan requirements, measured, never asserted in a timed test):
+``ilc`` worst RMS <= 1 nm after at most 10 trials and >= 50x below the best fixed-structure loop;
+``rc`` worst <= 3 nm in steady state (the last period).  The RMS is over the whole horizon
+(``x - r`` at every sample) unless named ``steady``; alongside stands the causal floor: the
+samples before the first command can act (the loop's relative delay) leave ``x = 0`` whatever
+any controller does.  Every scenario's run is written under ``<out stem>/<controller>/`` by
+:func:`studio.scenario_runs.write_scenario_runs`, so every number re-derives from its voltage.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from studio.errors import StudioError
+
+__all__ = ["run_bench_scan"]
+
+
+def _rms(res) -> np.ndarray:
+    return np.sqrt(np.mean((res.x_m - res.r_m[None, :]) ** 2, axis=1))
+
+
+def _steady(res, n_period: int) -> np.ndarray:
+    e = res.x_m[:, -n_period:] - res.r_m[None, -n_period:]
+    return np.sqrt(np.mean(e ** 2, axis=1))
+
+
+def run_bench_scan(out_path="results/bench/scan.json", force: bool = False,
+                   problem_path: str | None = None, max_iter: int | None = None,
+                   progress=None) -> dict:
+    """Run the benchmark and write its JSON (``max_iter``: ILC trials, default 10)."""
+    from studio.controllers.registry import build_controller
+    from studio.controllers.repetitive import memory_report, tune_rc
+    from studio.learning.ilc import run_ilc, write_trials
+    from studio.outputs import check_out_file, check_target, write_text
+    from studio.problem import load_problem
+    from studio.scenario_runs import write_scenario_runs
+    from studio.simulate import simulate
+
+    out = Path(out_path)
+    check_out_file(out, force)
+    runs_dir = out.with_suffix("")
+    problem = load_problem(problem_path or "problems/scan.toml")
+    period = problem.reference_period_s()
+    if period is None:
+        raise StudioError("bench scan needs a periodic reference", where=str(problem.path))
+    n_period = int(round(period / problem.Ts_s))
+    trials = int(max_iter or 10)
+    for name in ("ff", "damped-pi", "rc", "ilc"):
+        check_target(runs_dir / name, force, "scenario runs")
+    say = (lambda s: print(s, flush=True)) if progress else (lambda s: None)
+    scen = problem.scenarios()
+    rows, wall = {}, {}
+
+    def record(name, res, extra=None):
+        r, st = _rms(res), _steady(res, n_period)
+        rows[name] = {"nominal_rms_m": float(r[0]), "worst_rms_m": float(r.max()),
+                      "steady_nominal_rms_m": float(st[0]), "steady_worst_rms_m": float(st.max()),
+                      "runs": str(runs_dir / name), **(extra or {})}
+        say(f"{name}: worst {r.max() * 1e9:.3f} nm, steady worst {st.max() * 1e9:.3f} nm")
+
+    for name in ("ff", "damped-pi"):
+        t0 = time.perf_counter()
+        ctrl = build_controller(problem, name)
+        res = simulate(problem, ctrl, scenarios=scen)
+        wall[name] = time.perf_counter() - t0
+        write_scenario_runs(runs_dir / name, res, problem, force=force,
+                            document={"params": dict(ctrl.params)})
+        record(name, res)
+    t0 = time.perf_counter()
+    best = tune_rc(problem, scenarios=scen)
+    rc = best["controller"]
+    res = simulate(problem, rc, scenarios=scen)
+    wall["rc"] = time.perf_counter() - t0
+    write_scenario_runs(runs_dir / "rc", res, problem, force=force,
+                        document={"params": dict(rc.params), "lead_samples": rc.lead_samples,
+                                  "q_sections": rc.q_sections})
+    record("rc", res, {"memory": memory_report(rc)})
+    t0 = time.perf_counter()
+    ilc = run_ilc(problem, "ff", trials=trials, scenarios=scen, progress=say if progress else None)
+    wall["ilc"] = time.perf_counter() - t0
+    write_trials(runs_dir / "ilc", ilc, problem, force=force)
+    record("ilc", ilc.last, {"trials": trials, "worst_rms_m_per_trial":
+                             ilc.rms_m.max(axis=1).tolist(), "design": {
+                                 k: v for k, v in ilc.design.to_dict().items()
+                                 if k != "candidates"}})
+    r = problem.reference_m()
+    shift = ilc.design.shift
+    floor = float(np.sqrt(np.sum(r[:shift] ** 2) / r.size))
+    fixed = min(rows[n]["worst_rms_m"] for n in ("ff", "damped-pi"))
+    fixed_steady = min(rows[n]["steady_worst_rms_m"] for n in ("ff", "damped-pi"))
+    doc = {
+        "problem": problem.name, "problem_sha256": problem.sha256, "seed": problem.seed,
+        "cpu_count": os.cpu_count(), "samples": int(r.size), "period_samples": n_period,
+        "causal_floor_rms_m": floor, "rows": rows, "wall_s": wall,
+        "targets": {
+            "ilc_worst_le_1nm": {"worst_rms_m": rows["ilc"]["worst_rms_m"], "target_m": 1e-9,
+                                 "meets": rows["ilc"]["worst_rms_m"] <= 1e-9,
+                                 "at_causal_floor_within_5pct":
+                                     rows["ilc"]["worst_rms_m"] <= 1.05 * floor},
+            "ilc_50x_below_best_fixed": {"ratio": fixed / rows["ilc"]["worst_rms_m"],
+                                         "meets": fixed >= 50 * rows["ilc"]["worst_rms_m"],
+                                         "steady_ratio": fixed_steady
+                                         / rows["ilc"]["steady_worst_rms_m"]},
+            "rc_steady_worst_le_3nm": {"steady_worst_rms_m": rows["rc"]["steady_worst_rms_m"],
+                                       "target_m": 3e-9,
+                                       "meets": rows["rc"]["steady_worst_rms_m"] <= 3e-9},
+        },
+    }
+    write_text(out, json.dumps(doc, indent=2, default=float) + "\n", force=force)
+    return doc
