@@ -426,3 +426,25 @@ def test_scenarios_out_dir_re_derives_every_corner(tmp_path):
     assert main(["simulate", "--problem", "problems/scan.toml", "--controller", "ff",
                  "--scenarios", "--out", str(out)]) == 2
     assert (out / "0.csv").read_bytes() == before
+
+
+def test_feedforward_optimal_plays_the_optimal_voltage(tmp_path, capsys):
+    """``--feedforward optimal`` on ff (the table alone) gives the RMS the optimiser predicted for
+    its voltage (an open loop: only the DAC's 8 uV steps differ); mimc has no set-point path."""
+    from studio.tune.optimal_ff import optimal_feedforward
+
+    text = open("problems/scan.toml", encoding="utf-8").read().replace(
+        "duration_s = 0.05\n", "duration_s = 0.01\n")
+    prob = tmp_path / "short.toml"
+    prob.write_text(text, encoding="utf-8")
+    assert main(["simulate", "--problem", str(prob), "--controller", "ff", "--feedforward",
+                 "optimal", "--json"]) == 0
+    got = json.loads(capsys.readouterr().out)["rms_m"]
+    opt = optimal_feedforward(load_problem(prob), scenarios=[{}])
+    assert got == pytest.approx(float(np.ravel(opt.rms_m)[0]), rel=0.01)
+    inverse = main(["simulate", "--problem", str(prob), "--controller", "ff", "--json"])
+    assert inverse == 0
+    assert json.loads(capsys.readouterr().out)["rms_m"] > 2 * got
+    assert main(["simulate", "--problem", str(prob), "--controller", "mimc", "--feedforward",
+                 "optimal"]) == 2
+    assert "no set-point path" in capsys.readouterr().err

@@ -167,7 +167,7 @@ def read_voltage(path, u_min_V: float | None = None, u_max_V: float | None = Non
 
 def run_simulation(problem, controller=None, *, voltage: VoltageRecord | None = None,
                    scenarios: list[dict] | None = None, seed: int | None = None,
-                   quantize: str = "exact"):
+                   quantize: str = "exact", table_V=None):
     """Simulate ``problem`` with ``controller``, or with a voltage at the actuator.
 
     Parameters
@@ -186,6 +186,8 @@ def run_simulation(problem, controller=None, *, voltage: VoltageRecord | None = 
         Sensor-noise seed (default: the problem's).
     quantize : {"exact", "dither"}
         Quantiser model.
+    table_V : numpy.ndarray, optional
+        The voltage table of a controller with one (``--feedforward optimal``), V.
 
     Returns
     -------
@@ -195,7 +197,8 @@ def run_simulation(problem, controller=None, *, voltage: VoltageRecord | None = 
     from studio.simulate import IOChain, control_context, simulate
 
     if voltage is None:
-        return simulate(problem, controller, scenarios=scenarios, seed=seed, quantize=quantize)
+        return simulate(problem, controller, scenarios=scenarios, seed=seed, quantize=quantize,
+                        table_V=table_V)
     prob = dataclasses.replace(problem, Ts_s=voltage.Ts_s)
     io = IOChain.direct()
     ctrl = OpenLoopVoltage(control_context(prob, io))
@@ -270,6 +273,23 @@ def write_closed_loop(path, result, force: bool = False) -> Path:
                             "y_m": result.y_m[0], "u_V": result.u_V[0]}, force=force)
 
 
+def _with_optimal_feedforward(problem, controller):
+    """``controller`` with the optimal voltage of the nominal design model as its set-point
+    path (:func:`studio.tune.optimal_ff.optimal_feedforward`), and that voltage table (V)."""
+    from studio.controllers.registry import TABLE_HOSTS, with_table_feedforward
+    from studio.simulate import control_context
+    from studio.tune.optimal_ff import optimal_feedforward
+
+    name = controller.name
+    if name not in TABLE_HOSTS:
+        raise StudioError(f"controller {name!r} has no set-point path for --feedforward optimal; "
+                          f"use one of {', '.join(TABLE_HOSTS)}", where="--feedforward")
+    opt = optimal_feedforward(problem, scenarios=[{}])
+    host = with_table_feedforward(name, control_context(problem), controller.params,
+                                  **dict(getattr(controller, "options", None) or {}))
+    return host, opt.u_cmd_V
+
+
 def _controller_from_args(problem, args):
     from studio.tune.params_file import load_params
     from studio.controllers.registry import build_controller
@@ -314,6 +334,11 @@ def add_parser(sub):
                         "file): refused by default; --force implies it")
     p.add_argument("--filter-order", type=filter_order_type(), default=None, metavar="N",
                    help="IMC filter order (without --params)")
+    p.add_argument("--feedforward", choices=["inverse", "optimal"], default="inverse",
+                   help="the controller's set-point path: its inverse-model feedforward "
+                        "(default) or the optimal voltage over the known reference (computed on "
+                        "the nominal design model within the actuator range; ff, ff-pid, pid, "
+                        "imc, imc2dof, fuzzy)")
     p.add_argument("--scenarios", action="store_true",
                    help="simulate the whole parameter-variation set (nominal first)")
     p.add_argument("--seed", type=seed_type(),
@@ -347,9 +372,14 @@ def run(args) -> int:
         controller = _controller_from_args(problem, args)
     elif args.params or args.filter_order is not None:
         raise StudioError("--params and --filter-order need --controller NAME")
+    table = None
+    if args.feedforward == "optimal":
+        if controller is None:
+            raise StudioError("--feedforward optimal needs --controller NAME")
+        controller, table = _with_optimal_feedforward(problem, controller)
     scenarios = problem.scenarios() if args.scenarios else None
     result = run_simulation(problem, controller, voltage=voltage, seed=args.seed,
-                            scenarios=scenarios)
+                            scenarios=scenarios, table_V=table)
     summary = simulation_summary(result, problem, with_reference=voltage is None)
     summary["voltage_file"] = voltage.path if voltage else None
     if out is not None:

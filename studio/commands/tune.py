@@ -44,6 +44,9 @@ def add_parser(sub):
                    help="evaluate scenarios on an existing Dask scheduler")
     p.add_argument("--out", default=None, metavar="FILE",
                    help="write the tuned parameters (JSON) for simulate/compare/codegen")
+    p.add_argument("--feedforward", choices=["inverse", "optimal"], default="inverse",
+                   help="ilc: the first table, the inverse-model feedforward's voltage "
+                        "(default) or the optimal voltage of the nominal design model")
     p.add_argument("--trials", type=count_type(MAX_TRIALS, "MAX_TRIALS"), default=10, metavar="N",
                    help="ilc: learning trials after the first (default 10)")
     p.add_argument("--base", default="ff", metavar="NAME", choices=tuple(TABLE_HOSTS),
@@ -70,7 +73,13 @@ def run_ilc_command(args, problem) -> int:
         raise StudioError("ilc learns over whole trials of the reference; --optimizer, "
                           "--workers, --scheduler and --horizon-s do not apply")
     show = sys.stderr.isatty() and not args.json
-    result = run_ilc(problem, args.base, trials=args.trials, seed=args.seed,
+    start, table = "inverse", None
+    if args.feedforward == "optimal":
+        from studio.tune.optimal_ff import optimal_feedforward
+
+        start, table = "optimal", optimal_feedforward(problem, scenarios=[{}]).u_cmd_V
+    result = run_ilc(problem, args.base, trials=args.trials, seed=args.seed, start=start,
+                     start_table_V=table,
                      progress=(lambda line: print(line, file=sys.stderr)) if show else None,
                      **opts)
     if args.out:
@@ -101,6 +110,10 @@ def run(args) -> int:
     problem = load(args)
     if args.controller == "ilc":
         return run_ilc_command(args, problem)
+    if args.feedforward != "inverse":
+        raise StudioError("--feedforward optimal is built for ilc (and studio simulate); tuning "
+                          f"{args.controller} on a voltage table is not available yet",
+                          where="--feedforward")
     if args.filter_order is not None and args.filter_order < 2 and args.controller in FILTER_ORDER:
         raise StudioError(f"--filter-order {args.filter_order} is below the plant's relative degree "
                           "(2): the IMC controller would be improper; use 2 or more")
