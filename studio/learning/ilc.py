@@ -160,7 +160,10 @@ class ILCResult:
 
 
 def trial_seed(problem_seed: int, trial: int) -> int:
-    """The sensor-noise seed of trial ``trial`` (0: the starting table), from the problem's."""
+    """The sensor-noise seed of trial ``trial`` (0: the starting table), from the problem's.
+
+    The constant keeps these streams apart from the other seeded steps derived from the same
+    problem seed (tuning, identification)."""
     return int(np.random.SeedSequence([int(problem_seed), 4110, int(trial)]).generate_state(1)[0])
 
 
