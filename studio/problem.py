@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from studio.errors import ProblemError, StudioError
+from studio.device.spec import DeviceSpec, parse_device
 from studio.limits import number
 from studio.models.hysteresis import make_hysteresis
 from studio.models.plant import PLANT_KEYS, LinearParams, Plant
@@ -144,6 +145,8 @@ class Problem:
     creep_params: dict = field(default_factory=dict)
     #: the stage the loop runs on (``[truth]``); None: the design model
     truth: StageSpec | None = None
+    #: how to address a PI controller (``[device]``, :mod:`studio.device.spec`); None: not given
+    device: DeviceSpec | None = None
 
     # -- the design model and the truth ---------------------------------------------------
     def design_stage(self) -> StageSpec:
@@ -231,11 +234,18 @@ class Problem:
             out.append({n: nominal[n] * (1.0 + w * float(ci)) for n, w, ci in zip(names, widths, c)})
         return out
 
+    def device_spec(self) -> DeviceSpec:
+        """The ``[device]`` section, or its defaults for this problem's period and limits."""
+        if self.device is not None:
+            return self.device
+        return parse_device(None, self.path, period_s=self.Ts_s, u_min_V=self.actuator.u_min_V,
+                            u_max_V=self.actuator.u_max_V)
+
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["linear"] = self.linear.as_dict()
         # keys of a model that has none keep the dict of a problem file without them
-        for key in ("creep_params", "truth"):
+        for key in ("creep_params", "truth", "device"):
             if not d[key]:
                 del d[key]
         if self.truth is not None:
@@ -310,7 +320,7 @@ def parse_problem(data: dict, path: str = "<problem>", sha256: str = "") -> Prob
     """Validate a parsed TOML document; see :func:`load_problem`."""
     allowed = {"name", "description", "seed", "plant", "hysteresis", "creep", "truth",
                "reference", "control", "actuator", "sensor", "variation", "simulation",
-               "identification", "flow"}
+               "identification", "flow", "device"}
     for key in data:
         if key not in allowed:
             raise _err(path, key, f"unknown top-level key; allowed: {sorted(allowed)}")
@@ -411,7 +421,10 @@ def parse_problem(data: dict, path: str = "<problem>", sha256: str = "") -> Prob
                       hysteresis_params=hparams, reference=reference, Ts_s=Ts,
                       actuator=actuator, sensor=sensor, variation=variation, simulation=simulation,
                       identification=ident, flow=_flow_section(data, path),
-                      creep_params=design.creep_params, truth=truth)
+                      creep_params=design.creep_params, truth=truth,
+                      device=None if "device" not in data else parse_device(
+                          data["device"], path, period_s=Ts, u_min_V=actuator.u_min_V,
+                          u_max_V=actuator.u_max_V))
     from studio.problem_checks import check_problem
 
     check_problem(problem)
