@@ -112,6 +112,27 @@ class ILCDesign:
     def to_dict(self) -> dict:
         return dict(self.__dict__)
 
+    @classmethod
+    def from_dict(cls, d: dict) -> "ILCDesign":
+        """The design :meth:`to_dict` wrote (``scenarios.json``'s ``design`` of ``studio tune
+        ilc --out``); ValueError naming the key that is missing or of the wrong type."""
+        out = {}
+        for name, kind in (("gain", float), ("rho_rel", float), ("shift", int)):
+            v = d.get(name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+                raise ValueError(f"design.{name}: expected a finite number, got {v!r}")
+            out[name] = kind(v)
+        for name in ("q_cutoff", "q_cutoff_Hz"):
+            v = d.get(name)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))
+                                  or not 0 < v):
+                raise ValueError(f"design.{name}: expected a positive number or null, got {v!r}")
+            out[name] = None if v is None else float(v)
+        if not 0 < out["gain"] <= 2 or out["rho_rel"] <= 0 or out["shift"] < 0:
+            raise ValueError("design: need 0 < gain <= 2, rho_rel > 0 and shift >= 0")
+        return cls(contraction=list(d.get("contraction", [])),
+                   predicted_rms_m=list(d.get("predicted_rms_m", [])), candidates=[], **out)
+
 
 @dataclass
 class ILCResult:
@@ -306,7 +327,7 @@ def design_ilc(J_design: np.ndarray, J_scen: list, e0: list, trials: int, noise_
 def run_ilc(problem, controller: str = "ff", params: dict | None = None, *, trials: int = 10,
             start: str = "inverse", start_table_V: np.ndarray | None = None,
             scenarios: list | None = None, seed: int | None = None, design: ILCDesign | None = None,
-            progress=None, **options) -> ILCResult:
+            progress=None, trial_runner=None, on_design=None, **options) -> ILCResult:
     """Learn each scenario's voltage table over ``trials`` trials.
 
     Parameters
@@ -332,6 +353,14 @@ def run_ilc(problem, controller: str = "ff", params: dict | None = None, *, tria
         A fixed learning law (default: :func:`design_ilc`).
     progress : callable, optional
         Called with one line per trial.
+    trial_runner : callable, optional
+        Runs the trials somewhere else than in simulation (a device, say):
+        ``trial_runner(table_V (1, N), seed) -> result`` with ``r_m`` (N,), ``x_m`` and ``y_m``
+        (1, N), m: one stage, whose RMS is that of its ``x_m``.  The learning law is still
+        designed over ``scenarios`` in simulation (unless ``design`` is given); the result then
+        has one scenario, the runner's, with empty overrides.
+    on_design : callable, optional
+        Called with the :class:`ILCDesign` once it is known (before the first learning trial).
     **options
         Structural options of the feedback controller (``filter_order=``...).
 
@@ -368,18 +397,25 @@ def run_ilc(problem, controller: str = "ff", params: dict | None = None, *, tria
     else:
         raise DesignError(f"ilc: unknown start '{start}'; use inverse, optimal or zero")
     tables = np.broadcast_to(v0, (S, n)).copy()
-    trial = _Trials(problem, host, scen)
     seeds = [trial_seed(base_seed, 0)]
-    res = trial.run(tables, seeds[0])
-    rms = [np.sqrt(np.mean((res.x_m - res.r_m) ** 2, axis=1))]
-    if progress:
-        progress(f"ilc trial 0 (start: {start}): worst {rms[0].max() * 1e9:.2f} nm RMS")
+    run = _Trials(problem, host, scen).run
+    if design is None or trial_runner is None:
+        res = run(tables, seeds[0])
     Jd = _linearised(problem, host, problem.plant(), [{}], tables[:1], seeds[0])[0]
     if design is None:
         Js = _linearised(problem, host, problem.truth_plant(), scen, tables, seeds[0])
         e0 = [res.r_m - res.x_m[i] for i in range(S)]
         design = design_ilc(Jd, Js, e0, int(trials), _noise_rms(problem), problem.Ts_s,
                             seed=base_seed, progress=progress)
+    if on_design is not None:
+        on_design(design)
+    if trial_runner is not None:   # one stage, elsewhere: its own first trial
+        run, scen, S = trial_runner, [{}], 1
+        tables = tables[:1].copy()
+        res = run(tables, seeds[0])
+    rms = [np.sqrt(np.mean((res.x_m - res.r_m) ** 2, axis=1))]
+    if progress:
+        progress(f"ilc trial 0 (start: {start}): worst {rms[0].max() * 1e9:.2f} nm RMS")
     m = design.shift
     L = learning_filter(Jd[m:, :n - m], design.rho_rel)
     Q = q_filter_matrix(n - m, design.q_cutoff)
@@ -392,7 +428,7 @@ def run_ilc(problem, controller: str = "ff", params: dict | None = None, *, tria
         tables[:, :n - m] += dv
         tables[:, n - m:] = tables[:, n - m - 1:n - m]   # never acts within the horizon
         seeds.append(trial_seed(base_seed, j))
-        res = trial.run(tables, seeds[-1])
+        res = run(tables, seeds[-1])
         rms.append(np.sqrt(np.mean((res.x_m - res.r_m) ** 2, axis=1)))
         if progress:
             progress(f"ilc trial {j}/{trials}: worst {rms[-1].max() * 1e9:.3f} nm RMS, nominal "

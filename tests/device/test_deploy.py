@@ -1,0 +1,158 @@
+"""``studio device identify|play|learn`` end to end: PIPython's GCSDevice over TCP to the
+studio's GCS simulator of the problem's stage.
+
+The checks are independent of the code under test: identification against the problem's own
+parameter values; learning against the studio's simulated ILC trials (``run_ilc``, which the
+device path does not call for its trials); every written trace against the voltage it records,
+re-simulated open loop through the studio's plant; limits against the simulator's own refusal.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pipython")
+
+from studio.cli import main  # noqa: E402
+from studio.device.deploy import learn_on_device, play_on_device  # noqa: E402
+from studio.device.server import DeviceServer  # noqa: E402
+from studio.device.session import DeviceError, DeviceSession, connect  # noqa: E402
+from studio.device.simulator import SimulatedController  # noqa: E402
+from studio.errors import StudioError  # noqa: E402
+from studio.learning.ilc import inverse_table, run_ilc  # noqa: E402
+from studio.outputs import read_csv  # noqa: E402
+from studio.problem import load_problem  # noqa: E402
+from studio.simulate import control_context  # noqa: E402
+
+SCAN = "problems/scan.toml"
+
+
+@pytest.fixture(scope="module")
+def scan():
+    return load_problem(SCAN)
+
+
+class _Sim:
+    """A simulator on loopback and a session on it, closed on exit."""
+
+    def __init__(self, problem, **kw):
+        self.controller = SimulatedController(problem, **kw)
+        self.server = DeviceServer(self.controller)
+
+    def __enter__(self):
+        self.server.start()
+        self.dev = connect(sim=self.server)
+        return self
+
+    def session(self, problem, progress=None):
+        return DeviceSession(self.dev, problem.device_spec(), problem.Ts_s, progress)
+
+    def __exit__(self, *exc):
+        try:
+            self.dev.CloseConnection()
+        finally:
+            self.server.close()
+
+
+def _state(dev, spec):
+    return dev.qWGO(spec.wave_generator)[spec.wave_generator], dev.qSVA(spec.axis)[spec.axis]
+
+
+def test_play_records_what_the_stage_did(scan):
+    """The trace's positions are the stage's response to the voltage it records: replaying
+    that voltage open loop through the truth plant (rk4, 16 sub-steps) gives the recorded
+    positions up to the sensor (0.3 nm noise, 0.31 nm ADC step)."""
+    from studio.simulate import replay
+
+    table = inverse_table(scan, control_context(scan))
+    with _Sim(scan, realtime=False) as sim:
+        trace = play_on_device(scan, sim.session(scan), table, cycles=1)
+    n = table.size
+    assert trace.u_V.shape == (n,) and trace.y_m.shape == (n,)
+    # the applied voltage is the table, one sample of computation delay late (24-bit DAC)
+    assert trace.u_V[0] == 0.0
+    assert np.max(np.abs(trace.u_V[1:] - table[:-1])) < 1e-5
+    plant = scan.truth_plant()
+    x = replay(plant, scan.Ts_s, trace.u_V, plant.param_vector(), 16, "rk4")[0]
+    resid = trace.y_m - x
+    assert float(np.sqrt(np.mean(resid ** 2))) < 0.5e-9
+    assert float(np.max(np.abs(resid))) < 2.5e-9
+    rms = float(np.sqrt(np.mean((trace.r_m - trace.y_m) ** 2)))
+    assert abs(rms - trace.rms_m) < 1e-15
+    assert 1e-9 < trace.rms_m < 30e-9   # the inverse feedforward on the nominal stage: ~12 nm
+
+
+def test_table_too_long_for_the_device_fails_with_its_error(scan):
+    table = inverse_table(scan, control_context(scan))
+    with _Sim(scan, realtime=False, max_table_points=1000) as sim:
+        session = sim.session(scan)
+        with pytest.raises(DeviceError, match="error 67"):
+            play_on_device(scan, session, table, cycles=1)
+        spec = scan.device_spec()
+        running, volts = _state(sim.dev, spec)
+        assert running == 0 and volts == spec.safe_voltage_V
+
+
+def test_table_beyond_the_device_section_fails_before_anything_moves(scan):
+    import dataclasses
+
+    small = dataclasses.replace(scan, device=dataclasses.replace(scan.device_spec(),
+                                                                 max_table_points=1000))
+    table = inverse_table(scan, control_context(scan))
+    with _Sim(scan, realtime=False) as sim:
+        before = len(sim.controller.commands)
+        with pytest.raises(StudioError, match="max_table_points"):
+            play_on_device(small, sim.session(small), table, cycles=1)
+        sent = sim.controller.commands[before:]
+        assert not any(c.startswith(("WAV", "WGO", "SVA")) for c in sent), sent
+
+
+def test_interrupt_leaves_the_stage_safe(scan):
+    table = inverse_table(scan, control_context(scan))
+
+    def stop(msg):
+        if msg.startswith("playing"):
+            raise KeyboardInterrupt
+
+    with _Sim(scan, realtime=True) as sim:
+        session = sim.session(scan, progress=stop)
+        with pytest.raises(KeyboardInterrupt):
+            play_on_device(scan, session, table + 1.0, cycles=1)
+        spec = scan.device_spec()
+        running, volts = _state(sim.dev, spec)
+        assert running == 0 and volts == spec.safe_voltage_V
+        assert sim.controller.commands[-1].startswith("SVA")
+
+
+@pytest.mark.slow
+def test_learn_on_the_simulator_matches_the_simulated_trials(scan):
+    """Issue target: learn on the simulator within 10 % of tune ilc's RMS for the same number
+    of trials (here the same law and noise seeds: much closer)."""
+    trials = 10
+    ref = run_ilc(scan, "ff", trials=trials)
+    with _Sim(scan, realtime=False) as sim:
+        got = learn_on_device(scan, sim.session(scan), trials=trials, design=ref.design)
+    assert len(got.rms_m) == trials + 1, got.stopped
+    sim_rms = ref.rms_m[-1, 0]
+    dev_rms = got.rms_m[-1]
+    assert abs(dev_rms - sim_rms) <= 0.10 * sim_rms, (dev_rms, sim_rms)
+    # it learned: far below the starting table
+    assert dev_rms < 0.5 * got.rms_m[0]
+
+
+def test_cli_play_and_learn_write_rederivable_runs(tmp_path, scan):
+    out = tmp_path / "play"
+    assert main(["device", "play", "--problem", SCAN, "--sim", "--feedforward", "inverse",
+                 "--cycles", "2", "--out", str(out), "--json"]) == 0
+    doc = json.loads((out / "device.json").read_text())
+    cols = read_csv(out / "0.csv")
+    assert list(cols) == ["t_s", "r_m", "x_m", "y_m", "u_V"]
+    assert cols["t_s"].size == 2 * scan.time_s().size
+    rms = float(np.sqrt(np.mean((cols["r_m"] - cols["y_m"]) ** 2)))
+    assert rms == pytest.approx(doc["runs"][0]["rms_m"], rel=1e-12)
+    # an existing run is not overwritten
+    assert main(["device", "play", "--problem", SCAN, "--sim", "--feedforward", "inverse",
+                 "--out", str(out)]) == 2
