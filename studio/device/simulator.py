@@ -75,10 +75,13 @@ Simplifications, each a difference from a real stage and controller:
 - after a run the output holds the last voltage applied (``VOL?``) and ``POS?`` the last
   recorded position; the next run still starts from rest;
 - one axis, one output channel, one wave generator and one wave table (the ``[device]`` ids);
-- ``realtime=True``: ``WGO?`` reports 1 until the run's duration has passed in wall time since
+- a run is simulated in a background thread (the answer to ``WGO`` does not wait for it);
+  ``realtime=True``: ``WGO?`` reports 1 until the run's duration has passed in wall time since
   the start (or its simulation finished, whichever is later), and only the points whose time
   has passed are recorded (``DRL?``); a stop (``WGO <gen> 0``, ``STP``, ``#24``) keeps the
-  points played so far.  ``realtime=False``: a run is over as soon as it is simulated.
+  points played so far.  ``realtime=False``: a run is over, and all its points recorded, as
+  soon as it is simulated.  A failed simulation sets error 555 once the run is over.
+  :meth:`SimulatedController.wait` waits for the end of a run (for in-process use).
 """
 
 from __future__ import annotations
@@ -240,7 +243,7 @@ class _Run:
         if self.stopped_at is not None:
             return self.stopped_at
         if not self.realtime:
-            return self.n
+            return self.n if self.done.is_set() else 0
         return min(self.n, int((time.monotonic() - self.start_s) / self.Ts_s))
 
     def running(self) -> bool:
@@ -399,9 +402,8 @@ class SimulatedController:
     def _update(self) -> None:
         """Take the end of a finished run into account (output, position, a failure)."""
         run = self._run
-        if run is None or run.finished or run.running():
-            return
-        run.done.wait()
+        if run is None or run.finished or run.running() or not run.done.is_set():
+            return  # a stopped run's simulation may still be finishing: taken at a later call
         run.finished = True
         if run.failure is not None:
             self.last_failure = run.failure
@@ -628,13 +630,36 @@ class SimulatedController:
         def work():
             return _trial_run(self.problem, self.host, self.overrides, played, seed)
 
-        if self.realtime:
-            self._thread = threading.Thread(target=run.simulate, args=(work,), daemon=True,
-                                            name="device-simulator-run")
-            self._thread.start()
-        else:
-            self._thread = None
-            run.simulate(work)
+        # in the background: the client's ERR? after WGO is answered at once, however long
+        # the simulation takes (PIPython waits a few seconds for an answer)
+        self._thread = threading.Thread(target=run.simulate, args=(work,), daemon=True,
+                                        name="device-simulator-run")
+        self._thread.start()
+
+    def wait(self, timeout_s: float | None = None) -> bool:
+        """Wait for the end of the present run (its simulation and, in realtime, its duration).
+
+        Parameters
+        ----------
+        timeout_s : float, optional
+            Longest wait, s (None: no limit).
+
+        Returns
+        -------
+        bool
+            True if no run is going on any more.
+        """
+        run = self._run
+        if run is None:
+            return True
+        if not run.done.wait(timeout_s):
+            return False
+        if run.realtime and run.stopped_at is None:
+            left_s = run.start_s + run.n * run.Ts_s - time.monotonic()
+            if timeout_s is not None and left_s > timeout_s:
+                return False
+            time.sleep(max(0.0, left_s))
+        return True
 
     def _check_start(self) -> int:
         """The error a start would raise, or the record decimation (periods per point)."""
