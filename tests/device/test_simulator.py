@@ -447,3 +447,52 @@ def test_device_sim_command_serves_until_stopped():
         proc.terminate()
         proc.wait(timeout=20)
     assert proc.returncode == 143  # SIGTERM: the command line's stop, 128 + 15
+
+
+# -- what a run plays, and its clock (an instant stand-in for the studio's simulation) ----------
+
+@pytest.fixture
+def instant(monkeypatch):
+    """Replace the simulation by an instant one that records its arguments: ``y = 0``,
+    ``u = played``."""
+    from studio.device import simulator
+
+    calls = []
+
+    def fake(problem, host, overrides, played_V, seed):
+        calls.append({"overrides": overrides, "played_V": played_V.copy(), "seed": seed})
+        return np.zeros(len(played_V)), played_V.copy()
+
+    monkeypatch.setattr(simulator, "_trial_run", fake)
+    return calls
+
+
+def test_a_run_plays_table_plus_offset_cycles_times_with_run_seeds(problem, instant):
+    from studio.learning.ilc import trial_seed
+
+    ctrl = SimulatedController(problem, scenario=4, seed=9, realtime=False)
+    upload(ctrl, [1.0, 2.0, 3.0])
+    configure(ctrl, cycles=3)
+    assert error(ctrl, "WOS 1 0.5") == 0 and ctrl.handle("WOS? 1") == "1=0.5\n"
+    assert start(ctrl) == 0 and start(ctrl) == 0
+    assert [c["seed"] for c in instant] == [trial_seed(9, 0), trial_seed(9, 1)]
+    assert instant[0]["overrides"] == problem.scenarios()[4]
+    assert instant[0]["played_V"].tolist() == [1.5, 2.5, 3.5] * 3
+    assert ctrl.handle("VOL? 1") == "1=3.5\n" and ctrl.handle("POS? A") == "A=0.0\n"
+
+
+def test_realtime_runs_last_their_duration(problem, instant):
+    ctrl = SimulatedController(problem, realtime=True)
+    upload(ctrl, [0.0] * 1000)
+    configure(ctrl, cycles=5)  # 5000 periods of 40 us: 0.2 s
+    t0 = time.monotonic()
+    assert error(ctrl, "WGO 1 1") == 0
+    seen = []
+    while ctrl.handle("WGO? 1") == "1=1\n":
+        seen.append(int(ctrl.handle("DRL? 1").split("=")[1]))
+        time.sleep(0.01)
+    wall_s = time.monotonic() - t0
+    assert wall_s >= 5000 * problem.Ts_s
+    assert ctrl.handle("DRL? 1") == "1=5000\n"
+    assert seen and seen[0] < 5000 and seen == sorted(seen) and len(set(seen)) > 3
+    assert error(ctrl, f"DRR? 1 {5000 + 1} 1") == 77
