@@ -341,9 +341,11 @@ class SimulatedController:
         self._gen = {"table": 0, "cycles": 0, "rate": 1, "interpol": 0, "offset_V": 0.0}
         self._record_rate = 1
         s = self.spec
+        #: record table -> (source, option) (``DRC``)
         self._record_config = {t: (s.axis, 0) for t in range(1, self.n_record_tables + 1)}
         self._record_config[s.position_record_table] = (s.axis, s.position_record_option)
-        self._record_config[s.voltage_record_table] = (str(s.output_channel), s.voltage_record_option)
+        self._record_config[s.voltage_record_table] = (str(s.output_channel),
+                                                       s.voltage_record_option)
         self._sva_V = 0.0
         self._out_V = 0.0
         self._pos_um = 0.0

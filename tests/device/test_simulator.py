@@ -311,6 +311,10 @@ def test_a_too_long_table_is_error_67_and_changes_nothing(problem, table_V):
         wait_idle(dev)
         assert dev.qDRL(1)[1] == 64  # the first bunch only
         assert dev.qERR() == 0
+        with pytest.raises(GCSError) as exc:
+            dev.qVOL(2)  # a failing query: an empty answer, the error at its ERR?
+        assert exc.value.val == 17
+        assert dev.qSAI() == ["A"]
 
 
 def test_wav_while_running_is_73_and_stp_stops(problem, table_V):
