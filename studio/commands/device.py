@@ -103,7 +103,7 @@ def add_parser(sub):
 def _session(args, problem, progress):
     """A :class:`studio.device.session.DeviceSession` on the chosen connection (and the
     simulator's server when ``--sim``), closed on the way out."""
-    from studio.device.session import DeviceSession, connect
+    from studio.device.session import DeviceSession, connect, disconnect
     from studio.errors import StudioError
 
     server = None
@@ -124,8 +124,7 @@ def _session(args, problem, progress):
         try:
             yield DeviceSession(dev, problem.device_spec(), problem.Ts_s, progress)
         finally:
-            with contextlib.suppress(Exception):
-                dev.CloseConnection()
+            disconnect(dev)
     finally:
         if server is not None:
             server.close()

@@ -31,7 +31,7 @@ import numpy as np
 from studio.device.spec import DeviceSpec
 from studio.errors import StudioError
 
-__all__ = ["DeviceSession", "Recording", "connect", "DeviceError"]
+__all__ = ["DeviceSession", "Recording", "connect", "disconnect", "DeviceError"]
 
 #: seconds between two ``WGO?`` polls while a run plays
 POLL_S = 0.01
@@ -99,13 +99,31 @@ def connect(*, tcp: str | None = None, usb: str | None = None, sim=None):
         else:
             host, _, port = tcp.partition(":")
             port = int(port) if port else 50000
-        return GCSDevice(gateway=PISocket(host, int(port)))
+        gateway = PISocket(host, int(port))
+        real_close = gateway.close
+
+        def close_once():   # GCSDevice's exit and its destructor both close the socket
+            if gateway.connected:
+                real_close()
+
+        gateway.close = close_once
+        return GCSDevice(gateway=gateway)
     except ValueError:
         raise StudioError(f"cannot read the address {tcp or usb!r}; use HOST[:PORT] or "
                           "SERIAL[:PID]") from None
     except OSError as exc:
         raise DeviceError(f"cannot connect to {tcp or usb or 'the simulator'}: "
                           f"{exc.strerror or exc}") from None
+
+
+def disconnect(device) -> None:
+    """Close a device of :func:`connect` through GCSDevice's own exit, which also unregisters
+    it from PIPython's class-wide connection callbacks (a device left registered is called, and
+    queries its closed socket, when a later connection opens)."""
+    try:
+        device.__exit__(None, None, None)
+    except Exception:  # noqa: BLE001 - closing after an error must not hide it
+        pass
 
 
 class DeviceSession:

@@ -19,7 +19,8 @@ pytest.importorskip("pipython")
 from studio.cli import main  # noqa: E402
 from studio.device.deploy import learn_on_device, play_on_device  # noqa: E402
 from studio.device.server import DeviceServer  # noqa: E402
-from studio.device.session import DeviceError, DeviceSession, connect  # noqa: E402
+from studio.device.session import (DeviceError, DeviceSession, connect,  # noqa: E402
+                                   disconnect)
 from studio.device.simulator import SimulatedController  # noqa: E402
 from studio.errors import StudioError  # noqa: E402
 from studio.learning.ilc import inverse_table, run_ilc  # noqa: E402
@@ -52,7 +53,7 @@ class _Sim:
 
     def __exit__(self, *exc):
         try:
-            self.dev.CloseConnection()
+            disconnect(self.dev)
         finally:
             self.server.close()
 
@@ -111,20 +112,25 @@ def test_table_beyond_the_device_section_fails_before_anything_moves(scan):
 
 
 def test_interrupt_leaves_the_stage_safe(scan):
+    """Ctrl-C while the table plays: the generator is stopped and the output set safe."""
     table = inverse_table(scan, control_context(scan))
+    spec = scan.device_spec()
+    with _Sim(scan, realtime=True) as sim:
+        session = sim.session(scan)
 
-    def stop(msg):
-        if msg.startswith("playing"):
+        def interrupted(duration_s):
+            assert sim.dev.qWGO(spec.wave_generator)[spec.wave_generator] == 1   # it plays
             raise KeyboardInterrupt
 
-    with _Sim(scan, realtime=True) as sim:
-        session = sim.session(scan, progress=stop)
+        session._wait = interrupted
         with pytest.raises(KeyboardInterrupt):
             play_on_device(scan, session, table + 1.0, cycles=1)
-        spec = scan.device_spec()
         running, volts = _state(sim.dev, spec)
         assert running == 0 and volts == spec.safe_voltage_V
-        assert sim.controller.commands[-1].startswith("SVA")
+        log = [c for c in sim.controller.commands if not c.startswith("ERR?")]
+        start = log.index(f"WGO {spec.wave_generator} 1")
+        assert f"WGO {spec.wave_generator} 0" in log[start:]
+        assert any(c.startswith(f"SVA {spec.axis}") for c in log[start:])
 
 
 @pytest.mark.slow
