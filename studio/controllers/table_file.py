@@ -1,0 +1,357 @@
+"""Wave-table files: a learned or optimised voltage table, stored to be played back or exported.
+
+What ``studio tune ilc --out DIR`` writes as ``DIR/table.json`` and ``studio codegen table
+--table FILE`` reads.  UTF-8 JSON, one object:
+
+``format``
+    :data:`FORMAT`.
+``source``
+    Where the table came from: one of :data:`SOURCES` (``"ilc"``, ``"optimal-ff"``,
+    ``"device-learn"``, ``"feedforward"``).
+``base``
+    The feedback controller under the table (a key of
+    :data:`studio.controllers.registry.TABLE_HOSTS`; ``"ff"``: none, the table alone).
+``period_s``
+    The control period the table is played at, s (the problem's ``Ts_s``).
+``n_points``
+    The number of samples of ``table_V``.
+``table_V``
+    The command of every sample, V, as in :mod:`studio.controllers.table`: ``v_k`` is commanded
+    at sample k; a loop with d samples of computation delay applies it at k + d
+    (:func:`studio.controllers.table.table_samples`).
+``problem``, ``problem_sha256``
+    The problem the table was made for: its name and file hash.
+``result``
+    Free summary of how it was made (RMS values, trials...), optional.
+
+Every reader goes through :func:`load_table_file`, which refuses anything else with a one-line
+:class:`~studio.errors.StudioError` ``"<path>: <key>: what is wrong; how to fix it"``, as
+:func:`studio.tune.params_file.load_params` does for parameter files.  :func:`write_table_file`
+writes atomically (:func:`studio.outputs.write_text`) and refuses to replace a file without
+``force``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from studio.errors import StudioError
+
+__all__ = ["FORMAT", "SOURCES", "load_table_file", "table_document", "write_table_file"]
+
+FORMAT = "piezo-studio/wave-table/1"
+#: what made a table
+SOURCES = ("ilc", "optimal-ff", "device-learn", "feedforward")
+#: keys every file holds, with their JSON types (``float`` accepts JSON integers too)
+REQUIRED_KEYS = {"format": str, "source": str, "base": str, "period_s": float, "n_points": int,
+                 "table_V": list}
+#: keys naming the problem the table was made for (required unless ``any_problem``)
+PROBLEM_KEYS = {"problem": str, "problem_sha256": str}
+#: informational keys
+OPTIONAL_KEYS = {"result": dict}
+#: how to get a valid file, quoted in the refusals
+REWRITE_HINT = "write one with 'studio tune ilc ... --out DIR' (DIR/table.json)"
+ANY_PROBLEM_HINT = "pass --any-problem (or --force) to use it anyway"
+#: relative agreement of ``period_s`` with the problem's ``Ts_s``
+PERIOD_REL_TOL = 1e-9
+_HASH_SHOWN = 16
+
+
+def _table_array(table_V) -> np.ndarray:
+    v = np.asarray(table_V, dtype=float)
+    if v.ndim != 1 or v.size == 0:
+        raise StudioError(f"a voltage table is one non-empty row of samples (V), got shape "
+                          f"{v.shape}")
+    if not np.all(np.isfinite(v)):
+        k = int(np.flatnonzero(~np.isfinite(v))[0])
+        raise StudioError(f"table_V[{k}] = {v[k]} is not finite")
+    return v
+
+
+def table_document(table_V, problem, *, period_s: float, source: str, base: str = "ff",
+                   result: dict | None = None) -> dict:
+    """The wave-table document of ``table_V`` for ``problem`` (see the module docstring).
+
+    Parameters
+    ----------
+    table_V : array_like, shape (N,)
+        The command of every sample, V (finite).
+    problem : studio.problem.Problem
+        The problem the table was made for (its name and hash are recorded).
+    period_s : float
+        The control period the table is played at, s.
+    source : str
+        One of :data:`SOURCES`.
+    base : str
+        The feedback under the table (a key of
+        :data:`studio.controllers.registry.TABLE_HOSTS`; ``"ff"``: none).
+    result : dict, optional
+        Free summary (RMS in m, trials, ...), JSON-able after :func:`studio.outputs.json_safe`.
+
+    Returns
+    -------
+    dict
+        ``table_V`` as a list of floats.
+
+    Raises
+    ------
+    StudioError
+        An empty or non-finite table, an unknown source or base, a non-positive period.
+    """
+    from studio.controllers.registry import TABLE_HOSTS
+
+    v = _table_array(table_V)
+    if source not in SOURCES:
+        raise StudioError(f"unknown table source {source!r}; use one of {', '.join(SOURCES)}")
+    if base not in TABLE_HOSTS:
+        raise StudioError(f"unknown base {base!r}; use one of {', '.join(TABLE_HOSTS)}")
+    period_s = float(period_s)
+    if not (math.isfinite(period_s) and period_s > 0):
+        raise StudioError(f"period_s = {period_s} must be a positive period in s")
+    doc = {"format": FORMAT, "source": source, "base": base, "period_s": period_s,
+           "n_points": int(v.size), "table_V": v.tolist(), "problem": problem.name,
+           "problem_sha256": problem.sha256}
+    if result is not None:
+        doc["result"] = dict(result)
+    return doc
+
+
+def table_text(doc: dict) -> str:
+    """The file text of a wave-table document: strict JSON (non-finite summary values as null),
+    ``repr`` floats, so that ``table_V`` reads back bit-identically."""
+    from studio.outputs import json_safe
+
+    return json.dumps(json_safe(doc), indent=1, allow_nan=False) + "\n"
+
+
+def write_table_file(path, table_V, problem, *, period_s: float, source: str, base: str = "ff",
+                     result: dict | None = None, force: bool = False) -> Path:
+    """Write a wave-table file atomically (see :func:`table_document` for the arguments).
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The file.
+    force : bool
+        Replace an existing file (default: refuse, naming it).
+
+    Returns
+    -------
+    pathlib.Path
+
+    Raises
+    ------
+    StudioError
+        A bad table (see :func:`table_document`), an existing file without ``force``, a missing
+        or unwritable directory.
+    """
+    from studio.outputs import check_out_file, write_text
+
+    doc = table_document(table_V, problem, period_s=period_s, source=source, base=base,
+                         result=result)
+    check_out_file(path, force)
+    return write_text(path, table_text(doc), force=force)
+
+
+# -- reading ----------------------------------------------------------------------------------
+def load_table_file(path, problem=None, any_problem: bool = False) -> dict:
+    """Read and validate a wave-table file.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The file.
+    problem : studio.problem.Problem, optional
+        The problem it will be played on: ``period_s`` must be its ``Ts_s`` and, unless
+        ``any_problem``, ``problem`` and ``problem_sha256`` its name and file hash (a problem
+        read from no file, with an empty hash, is matched by name only).
+    any_problem : bool
+        Accept a table made for another problem (the period is still checked).
+
+    Returns
+    -------
+    dict
+        The document, with ``table_V`` as a float64 :class:`numpy.ndarray` of ``n_points``
+        samples (V) and ``period_s`` as a float (s).
+
+    Raises
+    ------
+    StudioError
+        Anything wrong, as one line ``"<path>: <key>: what is wrong; how to fix it"``.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise StudioError(f"no such wave-table file; {REWRITE_HINT}", where=str(path))
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise StudioError(f"cannot read the wave-table file ({exc.strerror})",
+                          where=str(path)) from None
+    try:
+        doc = json.loads(raw.decode("utf-8"), object_pairs_hook=_no_duplicates,
+                         parse_constant=_no_constant)
+    except UnicodeDecodeError as exc:
+        raise StudioError(f"not UTF-8 text (offset {exc.start}); a wave-table file is UTF-8 "
+                          f"JSON: {REWRITE_HINT}", where=str(path)) from None
+    except json.JSONDecodeError as exc:
+        raise StudioError(f"not valid JSON ({exc.msg} at line {exc.lineno}); {REWRITE_HINT}",
+                          where=str(path)) from None
+    except RecursionError:
+        raise StudioError("not valid JSON (nested too deeply)", where=str(path)) from None
+    except _DuplicateKey as exc:
+        raise StudioError(f"not valid: the key {_key(exc.args[0])} appears twice in an object; "
+                          "keep one", where=str(path)) from None
+    except _NonFinite as exc:
+        raise StudioError(f"not strict JSON: {exc.args[0]} is no JSON number; every value must "
+                          "be finite", where=str(path)) from None
+    _check_layout(doc, path, _key)
+    v = _check_table(doc, path)
+    if problem is not None:
+        _check_period(doc, problem, path)
+        if not any_problem:
+            _check_problem(doc, problem, path)
+    out = dict(doc)
+    out["period_s"] = float(doc["period_s"])
+    out["table_V"] = v
+    return out
+
+
+class _NonFinite(Exception):
+    pass
+
+
+class _DuplicateKey(Exception):
+    pass
+
+
+def _no_duplicates(pairs: list) -> dict:
+    """``object_pairs_hook`` refusing an object that repeats a key (JSON keeps the last one)."""
+    out = {}
+    for k, v in pairs:
+        if k in out:
+            raise _DuplicateKey(k)
+        out[k] = v
+    return out
+
+
+def _key(name) -> str:
+    """A key as shown in ``where``: itself if plain, else its (short) repr."""
+    plain = isinstance(name, str) and name.isprintable() and 0 < len(name) <= 64
+    return name if plain else _short(name)
+
+
+def _no_constant(name: str):
+    """``parse_constant`` refusing ``NaN``, ``Infinity`` and ``-Infinity`` (Python's JSON reads
+    them; strict JSON has none)."""
+    raise _NonFinite(name)
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _check_layout(doc, path: Path, key_repr) -> None:
+    from studio.controllers.registry import TABLE_HOSTS
+
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
+        raise StudioError(f"not a wave-table file (expected format {FORMAT!r}); {REWRITE_HINT}",
+                          where=f"{path}: format")
+    known = {**REQUIRED_KEYS, **PROBLEM_KEYS, **OPTIONAL_KEYS}
+    for key in doc:
+        if key not in known:
+            raise StudioError(f"unknown key; a wave-table file holds only {list(known)}",
+                              where=f"{path}: {key_repr(key)}")
+    for key, typ in REQUIRED_KEYS.items():
+        if key not in doc:
+            raise StudioError(f"missing key; {REWRITE_HINT}", where=f"{path}: {key}")
+        value = doc[key]
+        ok = (_is_number(value) if typ is float
+              else isinstance(value, int) and not isinstance(value, bool) if typ is int
+              else isinstance(value, typ))
+        if not ok:
+            raise StudioError(f"malformed (expected {_type_name(typ)}, got {_short(value)})",
+                              where=f"{path}: {key}")
+    for key, typ in {**PROBLEM_KEYS, **OPTIONAL_KEYS}.items():
+        if key in doc and not isinstance(doc[key], typ):
+            raise StudioError(f"malformed (expected {_type_name(typ)}, got {_short(doc[key])})",
+                              where=f"{path}: {key}")
+    if doc["source"] not in SOURCES:
+        raise StudioError(f"unknown source {_short(doc['source'])}; use one of "
+                          f"{', '.join(SOURCES)}", where=f"{path}: source")
+    if doc["base"] not in TABLE_HOSTS:
+        raise StudioError(f"unknown base controller {_short(doc['base'])}; use one of "
+                          f"{', '.join(TABLE_HOSTS)}", where=f"{path}: base")
+    period = _float(doc["period_s"])
+    if not (math.isfinite(period) and period > 0):
+        raise StudioError(f"must be a positive, finite period in s, got {_short(doc['period_s'])}",
+                          where=f"{path}: period_s")
+
+
+def _float(value) -> float:
+    try:
+        return float(value)
+    except OverflowError:
+        return math.inf
+
+
+def _check_table(doc: dict, path: Path) -> np.ndarray:
+    values = doc["table_V"]
+    if not values:
+        raise StudioError(f"the table is empty; a wave table holds at least one sample; "
+                          f"{REWRITE_HINT}", where=f"{path}: table_V")
+    for k, value in enumerate(values):
+        if not _is_number(value):
+            raise StudioError(f"table values must be numbers (V), got {_short(value)}",
+                              where=f"{path}: table_V[{k}]")
+        if not math.isfinite(_float(value)):
+            raise StudioError(f"must be a finite voltage, got {_short(value)}; correct it or "
+                              "write the table again", where=f"{path}: table_V[{k}]")
+    if doc["n_points"] != len(values):
+        raise StudioError(f"says {doc['n_points']} samples but table_V holds {len(values)}; "
+                          "correct n_points or the table", where=f"{path}: n_points")
+    return np.array([_float(v) for v in values], dtype=np.float64)
+
+
+def _check_period(doc: dict, problem, path: Path) -> None:
+    period = _float(doc["period_s"])
+    if not math.isclose(period, float(problem.Ts_s), rel_tol=PERIOD_REL_TOL, abs_tol=0.0):
+        raise StudioError(f"the table is played at {period:g} s per sample but problem "
+                          f"{problem.name!r} runs at Ts_s = {problem.Ts_s:g} s; make the table "
+                          "for this problem's control period", where=f"{path}: period_s")
+
+
+def _short_hash(value: str) -> str:
+    if not value:
+        return "none"
+    return value[:_HASH_SHOWN] + ("..." if len(value) > _HASH_SHOWN else "")
+
+
+def _check_problem(doc: dict, problem, path: Path) -> None:
+    for key in PROBLEM_KEYS:
+        if not doc.get(key):
+            raise StudioError(f"the file does not say which problem the table was made for; "
+                              f"{REWRITE_HINT}, or {ANY_PROBLEM_HINT}", where=f"{path}: {key}")
+    name, sha = doc["problem"], doc["problem_sha256"]
+    ours = f"problem {problem.name!r} (sha256 {_short_hash(problem.sha256)})"
+    if name != problem.name:
+        raise StudioError(f"made for problem {_short(name)}, not for {ours}; make the table for "
+                          f"this problem, or {ANY_PROBLEM_HINT}", where=f"{path}: problem")
+    if problem.sha256 and sha != problem.sha256:
+        raise StudioError(f"made for problem {name!r} with sha256 {_short_hash(_short(sha))}, not "
+                          f"for {ours} (the problem file was changed since); make the table "
+                          f"again, or {ANY_PROBLEM_HINT}", where=f"{path}: problem_sha256")
+
+
+def _short(value) -> str:
+    from studio.controllers.domains import short_repr
+
+    return short_repr(value)
+
+
+def _type_name(typ: type) -> str:
+    return {str: "a string", float: "a number", int: "an integer", list: "a list",
+            dict: "an object"}.get(typ, typ.__name__)
