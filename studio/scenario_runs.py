@@ -4,7 +4,8 @@
 measurement ``y_k`` and the voltage applied over ``[t_k, t_k + Ts)``; ``repr`` floats, so a reload
 is bit-identical) and ``DIR/scenarios.json`` each scenario's parameter overrides and RMS
 tracking error (``x - r`` over the whole horizon), with the problem's name, hash and seed and
-whatever the caller adds (the controller, its parameters, an ILC run's trials).  The directory is
+whatever the caller adds (the controller, its parameters, an ILC run's trials; more CSV or JSON
+files, such as an ILC run's ``tables.csv`` and ``table.json``).  The directory is
 staged and published at once (:class:`studio.outputs.StagedDirectory`): never half written, never
 over an earlier run without ``force``.
 """
@@ -22,7 +23,8 @@ __all__ = ["write_scenario_runs"]
 
 def write_scenario_runs(directory, result, problem, *, document: dict | None = None,
                         per_scenario: list[dict] | None = None, extra_csv: dict | None = None,
-                        force: bool = False, what: str = "scenario runs"):
+                        extra_text: dict | None = None, force: bool = False,
+                        what: str = "scenario runs"):
     """Write ``result`` (a :class:`studio.simulate.SimResult` of S scenarios) into ``directory``.
 
     Parameters
@@ -36,6 +38,8 @@ def write_scenario_runs(directory, result, problem, *, document: dict | None = N
         More entries for each scenario's record (one dict per scenario).
     extra_csv : dict, optional
         File name -> columns (name -> array) of more CSV files.
+    extra_text : dict, optional
+        File name -> text (UTF-8) of more files, already formatted (a JSON document, say).
     force : bool
         Replace an earlier run's files.
     what : str
@@ -66,5 +70,7 @@ def write_scenario_runs(directory, result, problem, *, document: dict | None = N
                  "y_m": result.y_m[i], "u_V": result.u_V[i]}))
         for name, cols in (extra_csv or {}).items():
             (stage.path / name).write_text(csv_text(cols))
+        for name, text in (extra_text or {}).items():
+            (stage.path / name).write_text(text, encoding="utf-8")
         (stage.path / "scenarios.json").write_text(json.dumps(json_safe(doc), indent=2) + "\n")
         return stage.publish()

@@ -43,7 +43,9 @@ def add_parser(sub):
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="evaluate scenarios on an existing Dask scheduler")
     p.add_argument("--out", default=None, metavar="FILE",
-                   help="write the tuned parameters (JSON) for simulate/compare/codegen")
+                   help="write the tuned parameters (JSON) for simulate/compare/codegen; "
+                        "ilc: a directory of the trials, with table.json (the nominal "
+                        "scenario's learned table) for 'studio codegen table --table'")
     p.add_argument("--feedforward", choices=["inverse", "optimal"], default="inverse",
                    help="ilc: the first table, the inverse-model feedforward's voltage "
                         "(default) or the optimal voltage of the nominal design model")

@@ -410,8 +410,12 @@ def applied_table(problem, u_applied_V) -> np.ndarray:
 def write_trials(directory, result: ILCResult, problem, force: bool = False):
     """Write an ILC run so that every number can be re-derived from its applied voltage
     (:func:`studio.scenario_runs.write_scenario_runs`): ``DIR/<index>.csv`` of the last trial,
-    ``DIR/tables.csv`` (``t_s`` and every scenario's next table ``v<index>_V``) and
-    ``DIR/scenarios.json`` with the RMS of every trial, the noise seeds and the learning law."""
+    ``DIR/tables.csv`` (``t_s`` and every scenario's next table ``v<index>_V``),
+    ``DIR/scenarios.json`` with the RMS of every trial, the noise seeds and the learning law, and
+    ``DIR/table.json``: the nominal scenario's (index 0) learned table ``v0_V`` as a wave-table
+    file (:mod:`studio.controllers.table_file`, source ``"ilc"``, base the feedback under the
+    table), for ``studio codegen table --table DIR/table.json``."""
+    from studio.controllers.table_file import table_document, table_text
     from studio.scenario_runs import write_scenario_runs
 
     res = result.last
@@ -422,5 +426,13 @@ def write_trials(directory, result: ILCResult, problem, force: bool = False):
            "design": result.design.to_dict()}
     per = [{"rms_m_per_trial": result.rms_m[:, i].tolist()}
            for i in range(len(result.scenarios))]
+    summary = {"trials": doc["trials"], "start": result.start, "scenario": 0,
+               "overrides": dict(result.scenarios[0]),
+               "rms_m_per_trial": result.rms_m[:, 0].tolist(),
+               "note": "the table after the last trial's update: what the next trial plays"}
+    wave = table_document(result.tables_V[0], problem, period_s=problem.Ts_s, source="ilc",
+                          base=result.controller, result=summary)
     return write_scenario_runs(directory, res, problem, document=doc, per_scenario=per,
-                               extra_csv={"tables.csv": tables}, force=force, what="ILC trials")
+                               extra_csv={"tables.csv": tables},
+                               extra_text={"table.json": table_text(wave)}, force=force,
+                               what="ILC trials")

@@ -121,9 +121,8 @@ def test_fixed_design_and_refusals(scan):
         run_ilc(scan, "ff", trials=0)
 
 
-def test_cli_tune_ilc_writes_trials_and_refuses_to_overwrite(tmp_path, capsys):
-    from studio.cli import main
-
+def _short_scan_file(tmp_path):
+    """problems/scan.toml shortened to 4 ms and one varied parameter, as a file."""
     text = open("problems/scan.toml", encoding="utf-8").read()
     text = text.replace("duration_s = 0.05\n", "duration_s = 0.004\n").replace(
         'parameters = ["gain_N_per_V", "stiffness_N_per_m", "b1_N_per_m"]',
@@ -131,6 +130,13 @@ def test_cli_tune_ilc_writes_trials_and_refuses_to_overwrite(tmp_path, capsys):
     assert "duration_s = 0.004" in text
     prob = tmp_path / "short.toml"
     prob.write_text(text, encoding="utf-8")
+    return prob
+
+
+def test_cli_tune_ilc_writes_trials_and_refuses_to_overwrite(tmp_path, capsys):
+    from studio.cli import main
+
+    prob = _short_scan_file(tmp_path)
     out = tmp_path / "trials"
     assert main(["tune", "ilc", "--problem", str(prob), "--trials", "2", "--out", str(out),
                  "--json"]) == 0
@@ -141,3 +147,23 @@ def test_cli_tune_ilc_writes_trials_and_refuses_to_overwrite(tmp_path, capsys):
     before = (out / "0.csv").read_bytes()
     assert main(["tune", "ilc", "--problem", str(prob), "--trials", "1", "--out", str(out)]) != 0
     assert (out / "0.csv").read_bytes() == before
+
+
+def test_cli_tune_ilc_writes_the_nominal_table_as_a_wave_table_file(tmp_path, capsys):
+    from studio.cli import main
+    from studio.controllers.table_file import load_table_file
+    from studio.outputs import read_csv
+    from studio.problem import load_problem
+
+    prob = _short_scan_file(tmp_path)
+    out = tmp_path / "trials"
+    assert main(["tune", "ilc", "--problem", str(prob), "--trials", "1", "--out", str(out)]) == 0
+    problem = load_problem(prob)
+    doc = load_table_file(out / "table.json", problem)
+    tables = read_csv(out / "tables.csv")
+    assert doc["source"] == "ilc" and doc["base"] == "ff"
+    assert doc["period_s"] == problem.Ts_s and doc["n_points"] == len(problem.time_s())
+    assert np.array_equal(doc["table_V"], np.asarray(tables["v0_V"]))
+    assert len(doc["result"]["rms_m_per_trial"]) == 2
+    listed = (out / ".studio-files").read_text().splitlines()
+    assert "table.json" in listed and "tables.csv" in listed
