@@ -18,6 +18,12 @@ with ``verify=True``, proves the C equal to what was simulated and tuned:
 (c) instructions per step, counted with callgrind on the host build
     (:func:`studio.codegen.callgrind.instructions_per_step`) over recorded benchmark inputs.
 
+A wave table (``controller_name="table"``, a file of :mod:`studio.controllers.table_file`) is
+exported by :func:`codegen_table`: the table alone (base ``ff``) as a C array played by a sample
+index (:mod:`studio.codegen.table_export`), with the same checks -- the comparison is against
+the Python :class:`~studio.controllers.table.TableFeedForward` playing the table, and the
+per-step loop is checked against :func:`studio.simulate.simulate` playing it.
+
 The result, :class:`CodegenResult`, is written as ``codegen.json`` beside the sources; its paths
 are named relative to the output directory (``ff.c``, ``build/...``), so the directory can be
 moved or committed as it is.
@@ -41,12 +47,13 @@ from studio.codegen.loop import check_loop, loop_check_ok, loop_time, make_loop
 from studio.codegen.paths import moved, relative_paths
 from studio.codegen.sil import CController
 from studio.codegen.sil_compare import SilComparison, sil_compare
+from studio.codegen.table_export import TableCController, TableModel, compare_table, export_table
 from studio.codegen.verify import default_inputs, verify as verify_export
 from studio.errors import StudioError
 from studio.outputs import StagedDirectory, json_safe
 
 __all__ = ["BUDGET_CYCLES", "CALLGRIND_STEPS", "CodegenResult", "TARGET_INSTRUCTIONS", "codegen",
-           "default_out_dir"]
+           "codegen_table", "default_out_dir"]
 
 #: Samples of recorded benchmark inputs the callgrind count runs over (1 s at 10 kHz: one full
 #: period of the 1 Hz rectified sine, start-up and direction reversals included).
@@ -226,7 +233,8 @@ def codegen(problem, controller_name: str, params=None, options: dict | None = N
             prefix: str | None = None, *, filter_order: int | None = None,
             sil_horizon_s: float | None = None, check_loop_horizon_s: float | None = None,
             compilers: list[str] | None = None, callgrind_steps: int = CALLGRIND_STEPS,
-            progress=None, any_problem: bool = False) -> CodegenResult:
+            progress=None, any_problem: bool = False, table=None,
+            base: str | None = None) -> CodegenResult:
     """Export a controller designed for a problem to C and, optionally, verify it.
 
     Parameters
@@ -268,6 +276,11 @@ def codegen(problem, controller_name: str, params=None, options: dict | None = N
         ``progress(message)`` before each stage.
     any_problem : bool
         Accept a parameters file tuned for another problem (or an edited problem file).
+    table : str or os.PathLike, optional
+        With ``controller_name="table"``: the wave-table file (see :func:`codegen_table`).
+    base : str, optional
+        With ``controller_name="table"``: the feedback under the table (see
+        :func:`codegen_table`).
 
     Returns
     -------
@@ -290,6 +303,18 @@ def codegen(problem, controller_name: str, params=None, options: dict | None = N
         problem = load_problem(problem)
     if precision not in PRECISIONS:
         raise StudioError(f"precision {precision!r} unknown; use 'float' or 'double'")
+    if controller_name == "table" or table is not None or base is not None:
+        if controller_name != "table":
+            raise StudioError(f"--table and --base belong to 'studio codegen table', not to "
+                              f"'{controller_name}'")
+        if filter_order is not None or options:
+            raise StudioError("codegen table: the table alone has no structural options "
+                              "(--filter-order)")
+        return codegen_table(problem, table, base=base, params=params, precision=precision,
+                             out_dir=out_dir, verify=verify, force=force, prefix=prefix,
+                             sil_horizon_s=sil_horizon_s, compilers=compilers,
+                             callgrind_steps=callgrind_steps, progress=progress,
+                             any_problem=any_problem, t_start=t_start)
     if isinstance(params, (str, os.PathLike)):
         from studio.tune.params_file import load_params
 
@@ -368,5 +393,183 @@ def _verify(res: CodegenResult, problem, controller, tmp: Path, sil_horizon_s, c
         n = max(1, min(int(callgrind_steps), res.sil.n_samples))
         tr = res.sil.sil
         res.callgrind = instructions_per_step(export, tr.r_ctrl_m[:n], tr.y_m[:n], build_dir)
+    else:
+        res.skipped.append("callgrind: valgrind not found on PATH")
+
+
+#: the feedback controllers a wave table can be exported under (the table alone, for now)
+TABLE_CODEGEN_BASES = ("ff",)
+
+
+def _table_description(problem, doc: dict, path: Path, base: str) -> str:
+    """Header text of an exported table: where it came from and how to play it."""
+    import textwrap
+
+    delay = problem.sensor.delay_samples
+    n = doc["n_points"]
+    paras = [f"Wave table for problem '{problem.name}' from {path.name}",
+             f"Source: {doc['source']}, learned or optimised with base '{doc['base']}'; exported "
+             f"as base '{base}' (the table alone, no feedback).  {n} samples played at "
+             f"Ts = {doc['period_s']:g} s ({n * doc['period_s']:g} s).",
+             f"Call the step once per period from the first sample of the scan: it returns the "
+             f"command v_k of sample k, clamped to [{problem.actuator.u_min_V:g}, "
+             f"{problem.actuator.u_max_V:g}] V.  The table was made for a computation delay of "
+             f"{delay} sample(s): v_k acts from t_(k+{delay}).  r_m and y_m are not used."]
+    if doc.get("problem") != problem.name or doc.get("problem_sha256") != problem.sha256:
+        paras.append(f"Made for problem '{doc.get('problem')}' (sha256 "
+                     f"{str(doc.get('problem_sha256'))[:16]}), exported for this one.")
+    lines: list[str] = []
+    for para in paras:
+        lines += textwrap.wrap(para, width=92) + [""]
+    return "\n".join(lines).rstrip()
+
+
+def played_table(table_V, n: int) -> np.ndarray:
+    """The voltage ``n`` steps of the table player command, V: the table, then its last sample
+    held."""
+    v = np.asarray(table_V, dtype=float)
+    return v[np.minimum(np.arange(n), v.size - 1)]
+
+
+def codegen_table(problem, table, *, base: str | None = None, params=None,
+                  precision: str = "float", out_dir=None, verify: bool = False,
+                  force: bool = False, prefix: str | None = None,
+                  sil_horizon_s: float | None = None, compilers: list[str] | None = None,
+                  callgrind_steps: int = CALLGRIND_STEPS, progress=None,
+                  any_problem: bool = False, t_start: float | None = None) -> CodegenResult:
+    """Export a wave table to C and, optionally, verify it (``studio codegen table``).
+
+    Parameters
+    ----------
+    problem : studio.problem.Problem
+        The problem the table is played on (period, voltage limits, plant for the SIL run).
+    table : str or os.PathLike
+        The wave-table file (:func:`studio.controllers.table_file.load_table_file`: its period
+        must be the problem's, its problem this one unless ``any_problem``).
+    base : str, optional
+        The feedback under the table; default the file's.  Only ``"ff"`` (the table alone) is
+        exported; a table learned under feedback can be exported alone with ``base="ff"``
+        (a warning says so).
+    params : dict or str, optional
+        The base's parameters; the table alone takes none (refused if given).
+    precision, out_dir, verify, force, prefix, sil_horizon_s, compilers, callgrind_steps, \
+progress, any_problem
+        As for :func:`codegen`; the default prefix is ``table``.
+    t_start : float, optional
+        ``time.perf_counter()`` at the start of the flow (for ``wall_s``).
+
+    Returns
+    -------
+    CodegenResult
+        ``controller`` ``"table"``; ``options`` the base, the table's source, file and length;
+        ``params`` empty.
+
+    Raises
+    ------
+    StudioError
+        No or a bad table file, a base other than ``ff``, parameters for ``ff``, a bad output
+        directory or prefix.
+    """
+    from studio.controllers.registry import with_table_feedforward
+    from studio.controllers.table_file import load_table_file
+    from studio.simulate import control_context
+
+    t_start = time.perf_counter() if t_start is None else t_start
+    say = progress or (lambda msg: None)
+    if table is None:
+        raise StudioError("codegen table needs the wave-table file: --table FILE (e.g. "
+                          "DIR/table.json of 'studio tune ilc --out DIR')")
+    if precision not in PRECISIONS:
+        raise StudioError(f"precision {precision!r} unknown; use 'float' or 'double'")
+    path = Path(table)
+    doc = load_table_file(path, problem, any_problem)
+    base = doc["base"] if base is None else base
+    if base not in TABLE_CODEGEN_BASES:
+        raise StudioError(f"codegen table: base '{base}' (a table under feedback) is not "
+                          f"exported yet; export the table alone with --base ff",
+                          where="--base" if base != doc["base"] else f"{path}: base")
+    if params is not None:
+        raise StudioError("codegen table: the table alone (base ff) takes no parameters; drop "
+                          "--params", where="--params")
+    n = int(doc["n_points"])
+    options = {"base": base, "source": doc["source"], "n_points": n, "table": str(path)}
+    out = Path(out_dir) if out_dir is not None else default_out_dir(problem, "table", precision)
+    staged = StagedDirectory(out, force, what="a C module", allow_empty=True,
+                             legacy_owned=legacy_owned)
+    ctx = control_context(problem)
+    controller = with_table_feedforward(base, ctx)
+    v = doc["table_V"]
+    prefix = prefix or "table"
+    with staged:
+        tmp = staged.path.absolute()
+        say(f"exporting the table ({n} samples, {precision})")
+        try:
+            export = export_table(v, prefix, tmp, precision, problem.actuator.u_min_V,
+                                  problem.actuator.u_max_V,
+                                  _table_description(problem, doc, path, base), Ts_s=problem.Ts_s)
+        except CodegenError as exc:
+            raise CodegenError(f"table {path} cannot be exported: {exc}") from None
+        if doc["base"] != base:
+            export = _with_warning(export, f"the table was made under base '{doc['base']}' and "
+                                           f"is exported alone (base '{base}')")
+        res = CodegenResult("table", options, {}, precision, problem.name, out, export)
+        if verify:
+            _verify_table(res, problem, controller, v, tmp, sil_horizon_s, compilers,
+                          callgrind_steps, say)
+        res.wall_s = time.perf_counter() - t_start
+        res.export = moved(export, tmp, out.absolute())
+        if res.verify_result is not None:
+            res.verify_result = moved(res.verify_result, tmp, out.absolute())
+        (tmp / "codegen.json").write_text(json.dumps(json_safe(res.to_dict()), indent=2) + "\n")
+        staged.publish()
+    return res
+
+
+def _with_warning(export, warning: str):
+    from dataclasses import replace
+
+    return replace(export, warnings=export.warnings + (warning,))
+
+
+def _verify_table(res: CodegenResult, problem, controller, table_V, tmp: Path, sil_horizon_s,
+                  compilers, callgrind_steps, say) -> None:
+    """The checks of :func:`_verify` for a wave table: its comparison is against the Python
+    table controller (:class:`~studio.codegen.table_export.TableModel`), over more steps than
+    the table (so the hold is checked too)."""
+    export = res.export
+    build_dir = tmp / "build"
+    n = int(np.asarray(table_V).size)
+    span = float(np.ptp(problem.reference_m())) or 1e-5
+    r_ol, y_ol = default_inputs(n_steps=n + 50, amplitude_m=0.5 * span, seed=problem.seed)
+    model = TableModel(controller, table_V, export.precision)
+
+    def comparison(library, r_m, y_m):
+        return compare_table(export, model, TableCController(library, export.prefix,
+                                                       export.precision), r_m, y_m)
+
+    say("compiling, comparing, sanitizers, cross build")
+    vr = verify_export(export, r_ol, y_ol, build_dir, compilers=compilers, compare=comparison)
+    res.verify_result = vr
+    res.skipped += list(vr.skipped)
+    res.compilers = sorted({rec.compiler for rec in vr.compiles})
+    if vr.cross is not None and vr.cross.compile is not None:
+        res.compilers.append(vr.cross.compile.compiler)
+    if vr.library is None:
+        return
+    ctl = TableCController(vr.library, export.prefix, export.precision)
+    t = loop_time(problem, sil_horizon_s)
+    loop = make_loop(problem)
+    say(f"software in the loop ({t.size} samples)")
+    res.sil = sil_compare(problem, controller, export, ctl, t, loop=loop,
+                          python=TableModel(controller, table_V, "double"),
+                          twin=TableModel(controller, table_V, export.precision))
+    say("per-step loop against studio.simulate")
+    res.loop_check = check_loop(problem, controller, sil_horizon_s, trace=res.sil.python,
+                                table_V=played_table(table_V, t.size))
+    if valgrind_available():
+        say("callgrind")
+        k = max(1, min(int(callgrind_steps), res.sil.n_samples))
+        tr = res.sil.sil
+        res.callgrind = instructions_per_step(export, tr.r_ctrl_m[:k], tr.y_m[:k], build_dir)
     else:
         res.skipped.append("callgrind: valgrind not found on PATH")

@@ -240,7 +240,7 @@ def run_loop(problem, controller: Controller, step, t_s: np.ndarray | None = Non
 
 
 def check_loop(problem, controller: Controller, horizon_s: float | None = None,
-               trace: LoopTrace | None = None) -> dict:
+               trace: LoopTrace | None = None, table_V=None) -> dict:
     """Compare :func:`run_loop` with the Python controller against :func:`studio.simulate.simulate`.
 
     Parameters
@@ -254,6 +254,9 @@ def check_loop(problem, controller: Controller, horizon_s: float | None = None,
     trace : LoopTrace, optional
         A run of :func:`run_loop` with :class:`PythonController` over that horizon, to check
         instead of running one.
+    table_V : numpy.ndarray, optional
+        The voltage table of a controller that plays one (V, one sample per step of the
+        horizon), for the simulation; such a controller needs ``trace``.
 
     Returns
     -------
@@ -267,7 +270,7 @@ def check_loop(problem, controller: Controller, horizon_s: float | None = None,
     from studio.simulate import simulate
 
     t = loop_time(problem, horizon_s)
-    sim = simulate(problem, controller, t_s=t, converge=False)
+    sim = simulate(problem, controller, t_s=t, converge=False, table_V=table_V)
     tr = trace if trace is not None else run_loop(problem, controller,
                                                   PythonController(controller), t)
     if tr.t_s.size != t.size:

@@ -112,7 +112,7 @@ class SilComparison:
 
 
 def sil_compare(problem, controller: Controller, export, c_controller, t_s=None,
-                loop=None) -> SilComparison:
+                loop=None, *, python=None, twin=None) -> SilComparison:
     """Software in the loop: the compiled controller against the Python one on the benchmark.
 
     Two runs of :func:`~studio.codegen.loop.run_loop` over the same grid, noise and plant:
@@ -136,6 +136,13 @@ def sil_compare(problem, controller: Controller, export, c_controller, t_s=None,
         Time grid, s (default the problem's benchmark).
     loop : studio.simulate.ClosedLoop, optional
         A loop from :func:`~studio.codegen.loop.make_loop` to reuse.
+    python : object, optional
+        The Python controller of the double loop (``init()``, ``step(r_m, y_m)``, already
+        initialised); default :class:`~studio.codegen.loop.PythonController` of ``controller``.
+        A wave table passes its :class:`~studio.codegen.table_export.TableModel`.
+    twin : object, optional
+        The model fed the C loop's inputs in lockstep; default
+        :class:`~studio.codegen.sil.ModelController` of ``export``.
 
     Returns
     -------
@@ -144,9 +151,9 @@ def sil_compare(problem, controller: Controller, export, c_controller, t_s=None,
     """
     t0 = time.perf_counter()
     loop = loop or make_loop(problem)
-    py = run_loop(problem, controller, PythonController(controller), t_s, loop=loop)
+    py = run_loop(problem, controller, python or PythonController(controller), t_s, loop=loop)
     c_controller.init()
-    twin = ModelController(export)
+    twin = twin or ModelController(export)
     sil = run_loop(problem, controller, c_controller.step, t_s, twin=twin, loop=loop)
     agree = output_agreement(sil.u_cmd_V, sil.u_twin_V, export.precision)
     rms_rel = abs(sil.rms_m - py.rms_m) / py.rms_m if py.rms_m > 0 else abs(sil.rms_m)

@@ -359,6 +359,7 @@ def verify(
     cross: bool = True,
     rel_tol: float = DOUBLE_REL_TOL,
     ulp_tol: float = FLOAT_ULP_TOL,
+    compare=None,
 ) -> VerifyResult:
     """Compile, compare and check an exported module.
 
@@ -379,6 +380,10 @@ def verify(
         Run the Cortex-M4 cross build (skipped if no cross compiler).
     rel_tol, ulp_tol : float, optional
         Comparison thresholds (see :func:`compare_open_loop`).
+    compare : callable, optional
+        ``compare(library, r_m, y_m) -> Comparison``: the C-versus-model comparison of a
+        module that is no CasADi kernel (a wave table,
+        :func:`studio.codegen.table_export.compare_table`); default :func:`compare_open_loop`.
 
     Returns
     -------
@@ -419,8 +424,12 @@ def verify(
     harness_du = 0.0
     if all(r.ok for r in records):
         library = build_shared_library(export, build_dir, "gcc")
-        ctl = CController(library, export.prefix, export.precision, export.n_state)
-        comparison = compare_open_loop(export, r_m, y_m, ctl, rel_tol=rel_tol, ulp_tol=ulp_tol)
+        if compare is None:
+            ctl = CController(library, export.prefix, export.precision, export.n_state)
+            comparison = compare_open_loop(export, r_m, y_m, ctl, rel_tol=rel_tol,
+                                           ulp_tol=ulp_tol)
+        else:
+            comparison = compare(library, r_m, y_m)
         exe = build_harness(export, build_dir, "gcc")
         inputs = write_inputs(build_dir / f"{export.prefix}_inputs.txt", r_m, y_m)
         run = run_harness(exe, inputs)

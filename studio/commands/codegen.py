@@ -12,7 +12,8 @@ import sys
 from studio.commands._common import (
     add_force, add_json, add_problem, duration_type, filter_order_type, load)
 
-from studio.controllers.registry import DESIGNABLE as CONTROLLER_NAMES
+from studio.controllers.registry import CODEGEN as CONTROLLER_NAMES
+from studio.controllers.registry import TABLE_HOSTS
 
 
 def add_parser(sub):
@@ -24,13 +25,22 @@ def add_parser(sub):
                     "its model, runs it under ASan+UBSan, cross-compiles it for a "
                     "single-precision FPU, runs it in the loop with the Python plant over the "
                     "problem's benchmark against the Python controller, and counts its "
-                    "instructions per step with callgrind.")
+                    "instructions per step with callgrind.  'studio codegen table --table "
+                    "FILE' exports a wave table (DIR/table.json of 'studio tune ilc --out DIR') "
+                    "as a C array played sample by sample.")
     p.add_argument("controller", metavar="CONTROLLER",
                    help=f"one of {', '.join(CONTROLLER_NAMES)}")
     add_problem(p)
     p.add_argument("--params", default=None, metavar="FILE",
                    help="tuned parameters (JSON from 'studio tune --out'); default: the "
-                        "controller's defaults for the problem")
+                        "controller's defaults for the problem (table: the base's; ff takes "
+                        "none)")
+    p.add_argument("--table", default=None, metavar="FILE",
+                   help="table: the wave-table file to export (JSON, e.g. DIR/table.json of "
+                        "'studio tune ilc --out DIR')")
+    p.add_argument("--base", default=None, metavar="NAME", choices=tuple(TABLE_HOSTS),
+                   help="table: the feedback under the table (default the file's); only ff, "
+                        "the table alone, is exported")
     p.add_argument("--any-problem", action="store_true",
                    help="use a --params file tuned for another problem (or for an edited problem "
                         "file): refused by default; --force implies it")
@@ -83,14 +93,16 @@ def run(args) -> int:
     res = codegen(problem, args.controller, params=args.params, precision=args.precision,
                   out_dir=args.out, verify=args.verify, force=args.force, prefix=args.prefix,
                   filter_order=args.filter_order, sil_horizon_s=args.sil_horizon_s,
-                  progress=progress, any_problem=args.any_problem or args.force)
+                  progress=progress, any_problem=args.any_problem or args.force,
+                  table=args.table, base=args.base)
     d = res.to_dict()  # paths relative to the output directory
     if args.json:
         emit_json({"out_dir": str(res.out_dir), **d})
     else:
         opts = "".join(f" {k}={v}" for k, v in res.options.items())
-        print(f"{res.controller}{opts} exported in {res.precision} to {res.out_dir} "
-              f"({d['n_state']} states, {d['n_param']} parameters)")
+        size = (f"{res.options['n_points']} samples" if res.controller == "table"
+                else f"{d['n_state']} states, {d['n_param']} parameters")
+        print(f"{res.controller}{opts} exported in {res.precision} to {res.out_dir} ({size})")
         for f in d["files"]:
             print(f"  {res.out_dir / f}")
         for w in d["warnings"]:

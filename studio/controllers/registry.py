@@ -35,6 +35,9 @@ CONTROLLERS: dict[str, tuple[str, str]] = {
 THESIS_CONTROLLERS = ("ff", "ff-pid", "imc", "imc2dof", "mimc", "fuzzy")
 #: the controllers a user designs (tunes, compares, exports): the thesis' and the plain PID
 DESIGNABLE = THESIS_CONTROLLERS + ("pid",)
+#: what ``studio codegen`` exports: the designable controllers and a wave table (``table``, from
+#: a file of :mod:`studio.controllers.table_file`)
+CODEGEN = DESIGNABLE + ("table",)
 #: controllers whose structure takes a filter order (the IMC family)
 FILTER_ORDER = ("imc", "imc2dof", "imc2dof-filter", "mimc")
 #: controllers whose filter also takes a shape (``filter="lowpass"`` or ``"slow-pole"``)
