@@ -242,7 +242,8 @@ def codegen(problem, controller_name: str, params=None, options: dict | None = N
     problem : studio.problem.Problem or str or os.PathLike
         The problem (or its TOML file): period, voltage limits, plant, I/O chain, benchmark.
     controller_name : str
-        ``ff``, ``ff-pid``, ``pid``, ``imc``, ``imc2dof``, ``mimc`` or ``fuzzy``.
+        ``ff``, ``ff-pid``, ``pid``, ``imc``, ``imc2dof``, ``mimc`` or ``fuzzy``; ``table``
+        exports a wave-table file (``table=``) with :func:`codegen_table`.
     params : dict or str or os.PathLike, optional
         Parameter overrides (names with units, e.g. ``{"lambda_s": 1e-3}``), or a parameters file
         written by ``studio tune --out`` (its options are used too; validated by

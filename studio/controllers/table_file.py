@@ -41,7 +41,8 @@ import numpy as np
 
 from studio.errors import StudioError
 
-__all__ = ["FORMAT", "SOURCES", "load_table_file", "table_document", "write_table_file"]
+__all__ = ["FORMAT", "SOURCES", "load_table_file", "table_document", "table_text",
+           "write_table_file"]
 
 FORMAT = "piezo-studio/wave-table/1"
 #: what made a table
@@ -149,11 +150,10 @@ def write_table_file(path, table_V, problem, *, period_s: float, source: str, ba
         A bad table (see :func:`table_document`), an existing file without ``force``, a missing
         or unwritable directory.
     """
-    from studio.outputs import check_out_file, write_text
+    from studio.outputs import write_text
 
     doc = table_document(table_V, problem, period_s=period_s, source=source, base=base,
                          result=result)
-    check_out_file(path, force)
     return write_text(path, table_text(doc), force=force)
 
 
