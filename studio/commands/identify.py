@@ -16,6 +16,7 @@ file is written atomically (:mod:`studio.outputs`).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -54,6 +55,11 @@ def add_parser(sub):
     p.add_argument("--max-iter", type=iterations_type(), default=None, metavar="N",
                    help="iterations: least-squares evaluations (default 200) and PSO iterations "
                         "(default 2000)")
+    p.add_argument("--hold", choices=["foh", "zoh"], default="foh",
+                   help="how the record's voltage behaves between samples: linear (foh, a "
+                        "smoothly sampled measured voltage; default) or held over each period "
+                        "(zoh: a DAC's or wave generator's output, as 'studio device identify' "
+                        "records it)")
     p.add_argument("--skip", type=number_type(at_least=0.0, unit="s"), default=0.0, metavar="S",
                    help="ignore the first S seconds of each record in the cost")
     p.add_argument("--estimate-initial-state", action="store_true",
@@ -245,8 +251,9 @@ def run(args) -> int:
             raise StudioError(f"output exists ({', '.join(Path(e).name for e in existing)}); "
                               "pass --force to overwrite", where=str(out))
     problem = load(args)
-    train = load_record(args.data)
-    validation = load_record(args.validate) if args.validate else None
+    train = dataclasses.replace(load_record(args.data), hold=args.hold)
+    validation = (dataclasses.replace(load_record(args.validate), hold=args.hold)
+                  if args.validate else None)
     results = identify(problem, train, validation, method=args.method, fit=args.fit,
                        model=args.model, seed=args.seed, max_iter=args.max_iter,
                        skip_s=args.skip, estimate_initial_state=args.estimate_initial_state,
@@ -270,7 +277,8 @@ def run(args) -> int:
         _figures(results, problem, train, validation, args.skip, out, args.force)
         full = {"problem": problem.name, "data": str(args.data),
                 "validate": str(args.validate) if args.validate else None,
-                "skip_s": args.skip, "estimate_initial_state": args.estimate_initial_state,
+                "skip_s": args.skip, "hold": args.hold,
+                "estimate_initial_state": args.estimate_initial_state,
                 "results": [r.to_dict() for r in results]}
         from studio.outputs import json_safe as _finite
 

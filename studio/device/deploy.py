@@ -91,7 +91,7 @@ def write_run(directory, problem, session, traces: list, document: dict, *, tabl
     codegen table``)."""
     import json
 
-    from studio.controllers.table_file import table_document
+    from studio.controllers.table_file import table_document, table_text
     from studio.outputs import StagedDirectory, csv_text, json_safe
 
     doc = {"problem": problem.name, "problem_sha256": problem.sha256, "seed": problem.seed,
@@ -108,7 +108,7 @@ def write_run(directory, problem, session, traces: list, document: dict, *, tabl
             tdoc = table_document(table_V, problem, period_s=problem.Ts_s, source=source,
                                   base="ff", result={k: v for k, v in document.items()
                                                      if k.endswith("rms_m")})
-            (stage.path / "table.json").write_text(json.dumps(json_safe(tdoc), indent=1) + "\n")
+            (stage.path / "table.json").write_text(table_text(tdoc))
         (stage.path / "device.json").write_text(json.dumps(json_safe(doc), indent=2) + "\n")
         return stage.publish()
 

@@ -31,6 +31,9 @@ from studio.limits import MAX_LENGTH_M, MAX_RECORD_BYTES, MAX_RECORD_ROWS, MAX_V
 __all__ = ["Record", "load_record", "write_record", "record_slice", "INPUT_COLUMNS",
            "STEP_RTOL"]
 
+#: how a record's input behaves between samples (:class:`Record` ``hold``)
+HOLDS = ("foh", "zoh")
+
 #: Input columns recognised when ``input_column`` is not given, with their unit.
 INPUT_COLUMNS = {"u_V": "V", "u_N": "N"}
 
@@ -63,6 +66,11 @@ class Record:
         Unit of the input, e.g. ``"V"`` or ``"N"``.
     path : pathlib.Path or None
         The file the record was read from, if any.
+    hold : {"foh", "zoh"}
+        How the input behaves between samples: linear (``"foh"``, a smoothly sampled measured
+        input, the default) or held over ``[t_k, t_k + Ts)`` (``"zoh"``: a DAC's or a wave
+        generator's output as a controller's data recorder logs it).  The identification model
+        integrates the input the same way (:mod:`studio.identify.output_error`).
     """
 
     t_s: np.ndarray
@@ -71,6 +79,7 @@ class Record:
     input_name: str = "u_V"
     input_unit: str = "V"
     path: Path | None = None
+    hold: str = "foh"
 
     def __post_init__(self):
         arrays = {}
@@ -88,6 +97,8 @@ class Record:
             object.__setattr__(self, name, arr)
         if self.path is not None:
             object.__setattr__(self, "path", Path(self.path))
+        if self.hold not in HOLDS:
+            raise StudioError(f"Record: hold must be one of {', '.join(HOLDS)}, got {self.hold!r}")
 
     @property
     def n(self) -> int:

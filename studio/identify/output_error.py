@@ -2,7 +2,10 @@
 
 One record ``(t_k, u_k, x_k)``, ``k = 0..N``, and a :class:`~studio.models.plant.Plant` define the
 model output ``y_k(p, c)``: the plant's named ``step(z, u_k, u_{k+1}, p)`` (voltage linear between
-samples, i.e. a first-order hold, which suits a smoothly sampled measured voltage) accumulated over
+samples, i.e. a first-order hold, which suits a smoothly sampled measured voltage; with the
+record's ``hold = "zoh"`` ``step(z, u_k, u_k, p)``, the voltage held over each period as a DAC or a
+wave generator outputs it: on a stage resonating near the sampling rate the two differ by
+some per cent in mass and damping) accumulated over
 the record with ``mapaccum``, plus an optional constant sensor offset.  The fitness is the thesis'
 eq. 25: the RMS of ``y_k - x_k`` over the samples after the first ``skip_s`` seconds.
 
@@ -123,6 +126,9 @@ class OutputError:
         self.y = np.asarray(record.x_m, dtype=float)
         self.y_win = self.y[self.k0:]
         self.u = np.asarray(record.u, dtype=float)
+        # the input at the start and the end of every period (linear between, or held)
+        self._u0 = self.u[None, :-1]
+        self._u1 = self.u[None, :-1] if record.hold == "zoh" else self.u[None, 1:]
         self.nz = plant.n_state
         self.nq = plant.nq
         # the position the stage shows: x itself, or with creep and a structural mode a fixed
@@ -212,7 +218,7 @@ class OutputError:
     def simulate(self, p_fit=None, c=None) -> np.ndarray:
         """Model output ``y_k`` (m) at every sample of the record."""
         p = self.full_params(self.p_start[self.fit_idx] if p_fit is None else p_fit)
-        Z = np.asarray(self.simulator()(self.z0(c), self.u[None, :-1], self.u[None, 1:], p))
+        Z = np.asarray(self.simulator()(self.z0(c), self._u0, self._u1, p))
         z0 = self.z0(c)
         x = np.concatenate([[self._position(z0[:, None])[0]], self._position(Z)])
         self.evaluations += 1
@@ -240,7 +246,7 @@ class OutputError:
             for j in range(self.nq):
                 S0[2 + j, nf + 1 + j] = 1.0
         X0 = np.concatenate([z0, S0.ravel(order="F")])
-        out = np.asarray(self._aug_fn()(X0, self.u[None, :-1], self.u[None, 1:], p))
+        out = np.asarray(self._aug_fn()(X0, self._u0, self._u1, p))
         self.evaluations += 1
         x = np.concatenate([[self._position(z0[:, None])[0]], self._position(out[:nz])])
         if self._x_only:
@@ -279,7 +285,7 @@ class OutputError:
         if self.estimate_initial_state:
             # Start from the first measured sample, so the offset does not need a transient.
             z0 = ca.DM(self.z0(np.zeros(1 + self.nq)))
-        Z = self.simulator()(z0, ca.DM(self.u[None, :-1]), ca.DM(self.u[None, 1:]), pfull)
+        Z = self.simulator()(z0, ca.DM(self._u0), ca.DM(self._u1), pfull)
         if self._x_only:
             x = ca.horzcat(z0[0], Z[0, :])[self.k0:]
         else:

@@ -133,12 +133,20 @@ def test_interrupt_leaves_the_stage_safe(scan):
         assert any(c.startswith(f"SVA {spec.axis}") for c in log[start:])
 
 
+TRIALS = 10
+
+
+@pytest.fixture(scope="module")
+def ilc_ref(scan):
+    """The studio's simulated ILC run on the nominal and every variation scenario."""
+    return run_ilc(scan, "ff", trials=TRIALS)
+
+
 @pytest.mark.slow
-def test_learn_on_the_simulator_matches_the_simulated_trials(scan):
-    """Issue target: learn on the simulator within 10 % of tune ilc's RMS for the same number
-    of trials (here the same law and noise seeds: much closer)."""
-    trials = 10
-    ref = run_ilc(scan, "ff", trials=trials)
+def test_learn_on_the_simulator_matches_the_simulated_trials(scan, ilc_ref):
+    """Learn on the simulator within 10 % of tune ilc's RMS for the same number of trials
+    (the same law and the same noise seeds: in fact much closer)."""
+    trials, ref = TRIALS, ilc_ref
     with _Sim(scan, realtime=False) as sim:
         got = learn_on_device(scan, sim.session(scan), trials=trials, design=ref.design)
     assert len(got.rms_m) == trials + 1, got.stopped
@@ -162,3 +170,57 @@ def test_cli_play_and_learn_write_rederivable_runs(tmp_path, scan):
     # an existing run is not overwritten
     assert main(["device", "play", "--problem", SCAN, "--sim", "--feedforward", "inverse",
                  "--out", str(out)]) == 2
+
+
+def test_identify_on_the_simulator_recovers_the_stage(tmp_path, scan, capsys):
+    """The recorded excitation identifies the problem's own M, D, K, T (held voltage); the
+    record is what the recorder saw: its voltage replays to its positions."""
+    rec = tmp_path / "rec.csv"
+    # 70 ms: 1751 samples, a fraction of a second to simulate
+    assert main(["device", "identify", "--problem", SCAN, "--sim", "--duration-s", "0.07",
+                 "--out", str(rec), "--json"]) == 0
+    capsys.readouterr()
+    cols = read_csv(rec)
+    assert list(cols) == ["t_s", "u_V", "x_m"] and cols["t_s"].size == 1751
+    assert main(["identify", "--problem", SCAN, "--data", str(rec), "--hold", "zoh",
+                 "--json"]) == 0
+    got = json.loads(capsys.readouterr().out)["params"]
+    truth = {"M_kg": 24.46e-3, "D_Ns_per_m": 118.07, "K_N_per_m": 5.7e7, "T_N_per_V": 9.95}
+    for name, value in truth.items():
+        assert got[name] == pytest.approx(value, rel=5e-3), name
+    # the same record read as a linearly interpolated voltage misses the mass by per cents
+    assert main(["identify", "--problem", SCAN, "--data", str(rec), "--json"]) == 0
+    foh = json.loads(capsys.readouterr().out)["params"]
+    assert abs(foh["M_kg"] / truth["M_kg"] - 1) > 0.03
+
+
+@pytest.mark.slow
+def test_cli_learn_writes_a_table_that_plays_and_exports(tmp_path, scan, ilc_ref, capsys):
+    """learn --design DIR reuses a tune ilc law; its table.json plays back on the device at
+    the RMS it learned and exports to C."""
+    from studio.controllers.table_file import load_table_file
+
+    law = tmp_path / "ilc"
+    law.mkdir()
+    (law / "scenarios.json").write_text(json.dumps({"design": ilc_ref.design.to_dict()}))
+    out = tmp_path / "learn"
+    assert main(["device", "learn", "--problem", SCAN, "--sim", "--design", str(law),
+                 "--trials", "3", "--out", str(out), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert len(doc["rms_m_per_trial"]) == 4
+    for i, rms in enumerate(doc["rms_m_per_trial"]):   # every trial re-derivable from its file
+        cols = read_csv(out / f"{i}.csv")
+        assert float(np.sqrt(np.mean((cols["r_m"] - cols["y_m"]) ** 2))) == pytest.approx(
+            rms, rel=1e-12)
+    assert doc["rms_m_per_trial"][-1] < 0.5 * doc["rms_m_per_trial"][0]
+    table = load_table_file(out / "table.json", scan)
+    best = doc["best_trial"]
+    played = read_csv(out / f"{best}.csv")["u_V"]
+    assert np.max(np.abs(played[1:] - table["table_V"][:-1])) < 1e-5   # what that trial played
+    again = tmp_path / "again"
+    assert main(["device", "play", "--problem", SCAN, "--sim", "--table", str(out / "table.json"),
+                 "--out", str(again), "--json"]) == 0
+    replay = json.loads(capsys.readouterr().out)["rms_m"]
+    assert replay == pytest.approx(doc["best_rms_m"], rel=0.1)
+    assert main(["codegen", "table", "--problem", SCAN, "--table", str(out / "table.json"),
+                 "--out", str(tmp_path / "c"), "--json"]) == 0
