@@ -224,3 +224,34 @@ def test_cli_learn_writes_a_table_that_plays_and_exports(tmp_path, scan, ilc_ref
     assert replay == pytest.approx(doc["best_rms_m"], rel=0.1)
     assert main(["codegen", "table", "--problem", SCAN, "--table", str(out / "table.json"),
                  "--out", str(tmp_path / "c"), "--json"]) == 0
+
+
+def test_cli_play_over_tcp_to_a_served_simulator(tmp_path, capsys):
+    """``studio device-sim`` in its own process, ``studio device play --tcp`` against it."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+        [str(root)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]))
+    proc = subprocess.Popen([sys.executable, "-m", "studio.cli", "device-sim", "--problem",
+                             SCAN, "--port", "0", "--scenario", "3"],
+                            stderr=subprocess.PIPE, text=True, cwd=root, env=env)
+    try:
+        port = int(proc.stderr.readline().rsplit(":", 1)[1])
+        out = tmp_path / "tcp"
+        assert main(["device", "play", "--problem", SCAN, "--tcp", f"127.0.0.1:{port}",
+                     "--feedforward", "inverse", "--out", str(out), "--json"]) == 0
+    finally:
+        proc.terminate()
+        proc.wait(timeout=20)
+    doc = json.loads((out / "device.json").read_text())
+    assert "scenario 3" in doc["device"]
+    capsys.readouterr()
+    # a refused connection is one line, exit 3
+    assert main(["device", "play", "--problem", SCAN, "--tcp", f"127.0.0.1:{port}",
+                 "--feedforward", "inverse", "--out", str(tmp_path / "none")]) == 3
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "cannot connect" in err[0], err
