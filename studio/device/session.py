@@ -88,12 +88,7 @@ def connect(*, tcp: str | None = None, usb: str | None = None, sim=None):
                           "'pip install -e \".[device]\"' (PI's client library)") from None
     try:
         if usb is not None:
-            from pipython.pidevice.interfaces.piusb import PIUSB
-
-            serial, _, pid = usb.partition(":")
-            gateway = PIUSB()
-            gateway.connect(serial, int(pid, 0) if pid else None)
-            return GCSDevice(gateway=gateway)
+            return _connect_usb(usb, GCSDevice)
         if sim is not None:
             host, port = sim.address
         else:
@@ -114,6 +109,26 @@ def connect(*, tcp: str | None = None, usb: str | None = None, sim=None):
     except OSError as exc:
         raise DeviceError(f"cannot connect to {tcp or usb or 'the simulator'}: "
                           f"{exc.strerror or exc}") from None
+
+
+def _connect_usb(usb: str, GCSDevice):
+    """A GCSDevice on PIPython's pure-Python USB gateway (pyusb over libusb)."""
+    from pipython.pidevice.interfaces.piusb import PIUSB
+
+    serial, _, pid_text = usb.partition(":")
+    try:
+        pid = int(pid_text, 0) if pid_text else None
+    except ValueError:
+        raise StudioError(f"cannot read the USB product id {pid_text!r} of --usb {usb!r}; use "
+                          "SERIAL[:PID], PID as 0x1234 or a decimal number") from None
+    gateway = PIUSB()
+    try:
+        gateway.connect(serial, pid)
+    except Exception as exc:  # noqa: BLE001 - pyusb's errors (no backend, no device) vary
+        raise DeviceError(f"cannot open the USB controller {serial!r}: {exc} (PIPython's USB "
+                          "gateway needs libusb and access to the device; or use --tcp)") \
+            from None
+    return GCSDevice(gateway=gateway)
 
 
 def disconnect(device) -> None:

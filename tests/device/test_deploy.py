@@ -255,3 +255,45 @@ def test_cli_play_over_tcp_to_a_served_simulator(tmp_path, capsys):
                  "--feedforward", "inverse", "--out", str(tmp_path / "none")]) == 3
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "cannot connect" in err[0], err
+
+
+@pytest.mark.parametrize("argv, code, words", [
+    (["play", "--usb", "0123456789", "--feedforward", "inverse"], 3, "USB controller"),
+    (["play", "--usb", "01:zz", "--feedforward", "inverse"], 2, "product id"),
+    (["play", "--feedforward", "inverse"], 2, "exactly one of"),
+    (["play", "--sim", "--sim-scenario", "99", "--feedforward", "inverse"], 2, "scenarios"),
+    (["play", "--sim", "--table", "missing.json"], 2, "missing.json"),
+    (["learn", "--sim", "--design", "nowhere"], 2, "scenarios.json"),
+])
+def test_cli_refusals_are_one_line_and_write_nothing(tmp_path, capsys, monkeypatch, argv,
+                                                      code, words):
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "out"
+    assert main(["device", argv[0], "--problem", str(_root() / SCAN), *argv[1:],
+                 "--out", str(out)]) == code
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and words in err[0], err
+    assert not out.exists()
+
+
+def test_device_section_is_checked_when_the_problem_is_read(tmp_path):
+    from studio.errors import ProblemError
+
+    text = (_root() / SCAN).read_text()
+    for extra, key in (("servo_cycle_s = 3e-5", "device.servo_cycle_s"),
+                       ("max_table_points = 0", "device.max_table_points"),
+                       ("safe_voltage_V = 500.0", "device.safe_voltage_V"),
+                       ("wave_tabel = 1", "device.wave_tabel")):
+        f = tmp_path / "p.toml"
+        f.write_text(text + f"\n[device]\n{extra}\n")
+        with pytest.raises(ProblemError, match=key):
+            load_problem(f)
+    f.write_text(text + "\n[device]\nservo_cycle_s = 2e-5\nmax_table_points = 4096\n")
+    spec = load_problem(f).device_spec()
+    assert spec.rate(4e-5) == 2 and spec.max_table_points == 4096
+
+
+def _root():
+    from pathlib import Path
+
+    return Path(__file__).resolve().parents[2]
