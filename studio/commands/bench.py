@@ -27,6 +27,7 @@ DELEGATES = {
     "tune": ("studio.bench.tune", "run_bench_tune"),
     "codegen": ("studio.bench.codegen", "run_bench_codegen"),
     "scan": ("studio.bench.scan", "run_bench_scan"),
+    "device": ("studio.bench.device", "run_bench_device"),
 }
 
 DEFAULT_DIR = Path("results") / "bench"
@@ -97,7 +98,9 @@ def add_parser(subparsers):
              "tune": "robust tuning benchmark",
              "codegen": "instructions per step of the exported C",
              "scan": "fast periodic scan: ilc and rc against fixed-structure loops "
-                     "(--max-iter: ILC trials)"}
+                     "(--max-iter: ILC trials)",
+             "device": "ILC on the GCS device simulator through PIPython against the "
+                       "simulated trials (--max-iter: trials)"}
     for name in DELEGATES:
         _add_delegate(sub, name, helps[name])
     p.set_defaults(func=_no_bench)
