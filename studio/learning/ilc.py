@@ -235,8 +235,34 @@ def _linearised(problem, host, plant, scenarios, tables, seed):
         r_in = with_table(host, rc, v, 1)
         pp = plant.param_vector(s)
         w, _ = loop.run(r_in, noise, dither, pp, host.param_vector())
-        out.append(lifted_jacobian(loop, w[0], r_in, noise, dither, pp, host.param_vector()))
+        J = lifted_jacobian(loop, w[0], r_in, noise, dither, pp, host.param_vector())
+        if not np.all(np.isfinite(J)):
+            raise DesignError(_diverging(host, s))
+        out.append(J)
     return out
+
+
+def _diverging(host, scenario: dict) -> str:
+    """Why the learning cannot be designed: the loop under the table diverges when linearised
+    along its trial (an unstable feedback, the default gains of another stage, say), so its
+    lifted matrix overflows and no learning law can be derived from it."""
+    from studio.controllers.analysis import loop_analysis
+
+    base = host.name[:-len("-table")] if host.name.endswith("-table") else host.name
+    where = "the design model" if not scenario else f"scenario {scenario}"
+    why = ""
+    try:
+        la = loop_analysis(host)
+        if not la.stable:
+            gm = la.gain_margin_dB
+            why = (f"; its nominal linearised loop is unstable (largest closed-loop pole "
+                   f"|z| = {np.max(np.abs(la.poles)):.3g}"
+                   + (f", gain margin {gm:.1f} dB" if np.isfinite(gm) else "") + ")")
+    except Exception:  # noqa: BLE001 - the diagnosis is an addition to the message
+        pass
+    return (f"ilc: the loop of {base} under the table diverges on {where} (its linearisation "
+            f"along the first trial overflows){why}: its parameters do not stabilise this "
+            "stage; give the feedback parameters that do, or learn without feedback (base ff)")
 
 
 def _noise_rms(problem) -> float:

@@ -76,7 +76,17 @@ def lifted_jacobian(loop: ClosedLoop, w_m: np.ndarray, r_in: np.ndarray, noise_m
 
 def relative_delay(J: np.ndarray, rtol: float = 1e-9) -> int:
     """Samples between a command and its first effect on the position: the number of zero
-    sub-diagonals of ``J`` (2 for one sample of computation delay and the zero-order hold)."""
+    sub-diagonals of ``J`` (2 for one sample of computation delay and the zero-order hold).
+
+    Raises
+    ------
+    ValueError
+        ``J`` has an infinite or NaN entry (the linearised loop diverged: every comparison with
+        NaN is false, which would report no effect at all), or is zero (the table has no
+        effect).
+    """
+    if not np.all(np.isfinite(J)):
+        raise ValueError("the lifted matrix is not finite: the linearised loop diverges")
     scale = np.max(np.abs(J))
     if scale == 0:
         raise ValueError("the table has no effect on the position")

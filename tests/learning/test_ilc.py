@@ -167,3 +167,22 @@ def test_cli_tune_ilc_writes_the_nominal_table_as_a_wave_table_file(tmp_path, ca
     assert len(doc["result"]["rms_m_per_trial"]) == 2
     listed = (out / ".studio-files").read_text().splitlines()
     assert "table.json" in listed and "tables.csv" in listed
+
+
+def test_an_unstable_feedback_under_the_table_is_refused_with_its_diagnosis(tmp_path, capsys):
+    """ff-pid's default gains (the thesis stage's, 10 kHz) do not stabilise the scan stage (its
+    7.7 kHz resonance at 25 kHz): the linearisation along the first trial overflows.  That used
+    to reach the design as a NaN lifted matrix, whose relative delay came out as the whole trial
+    (every comparison with NaN is false), and ended in scipy building a 0 x 0 Q filter."""
+    from studio.cli import main
+    from studio.errors import DesignError
+
+    short = _scan(0.004, scenarios=False)
+    with pytest.raises(DesignError, match=r"ff-pid under the table diverges.*unstable"):
+        run_ilc(short, "ff-pid", trials=1)
+    with pytest.raises(ValueError, match="not finite"):
+        relative_delay(np.full((4, 4), np.nan))
+    prob = _short_scan_file(tmp_path)
+    assert main(["tune", "ilc", "--problem", str(prob), "--trials", "1", "--base", "ff-pid"]) != 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "diverges" in err[0] and "Traceback" not in err[0]
