@@ -170,7 +170,8 @@ def with_table_feedforward(name: str, context: ControlContext, params: dict | No
     Returns
     -------
     Controller
-        With ``n_reference = 2``; its name is ``"<name>+table"`` spelled ``<name>-table``.
+        With ``n_reference = 2``; its name is ``"<name>+table"`` spelled ``<name>-table``, and
+        ``table_base = name`` (what rebuilds it elsewhere, with its ``params`` and ``options``).
 
     Raises
     ------
@@ -193,5 +194,6 @@ def with_table_feedforward(name: str, context: ControlContext, params: dict | No
         opts.pop("with_feedforward", None)
     ctrl = make_controller(host, context, own or None, feedforward=table, **opts)
     ctrl.name = f"{name}-table"
+    ctrl.table_base = name
     ctrl.options = {k: v for k, v in opts.items()}
     return _host(ctrl)

@@ -14,17 +14,28 @@ from studio.errors import StudioError
 from studio.simulate import IOChain, simulate
 
 
-def _metrics_chunk(problem, controller_spec, scenarios: list[dict]) -> dict:
+def _metrics_chunk(problem, controller_spec, scenarios: list[dict], table_V=None) -> dict:
     """Simulate one chunk of scenarios; ``controller_spec = (name, params, options)`` or a
-    Controller instance."""
+    Controller instance; ``table_V`` (V, ``(N,)``) the voltage table of a controller with one
+    (its spec is then that of :func:`studio.controllers.registry.with_table_feedforward`)."""
     if isinstance(controller_spec, tuple):
-        from studio.controllers.registry import build_controller
+        from studio.controllers.registry import build_controller, with_table_feedforward
 
         name, params, options = controller_spec
-        controller = build_controller(problem, name, params, **options)
+        if table_V is None:
+            controller = build_controller(problem, name, params, **options)
+        else:
+            from studio.simulate import control_context
+
+            controller = with_table_feedforward(name, control_context(problem), params,
+                                                **options)
     else:
         controller = controller_spec
-    res = simulate(problem, controller, scenarios=scenarios, quantize="exact")
+    if table_V is None:
+        res = simulate(problem, controller, scenarios=scenarios, quantize="exact")
+    else:
+        res = simulate(problem, controller, scenarios=scenarios, quantize="exact",
+                       table_V=table_V)
     e = res.r_m[None, :] - res.x_m
     io = IOChain.from_problem(problem)
     u = res.u_V
@@ -52,8 +63,10 @@ def _merge(parts: list[dict]) -> dict:
 class InProcessExecutor:
     """Every scenario in one vectorised CasADi call in this process."""
 
-    def evaluate(self, problem, controller, scenarios: list[dict]) -> dict:
-        return _metrics_chunk(problem, controller, scenarios)
+    def evaluate(self, problem, controller, scenarios: list[dict], table_V=None) -> dict:
+        if table_V is None:
+            return _metrics_chunk(problem, controller, scenarios)
+        return _metrics_chunk(problem, controller, scenarios, table_V)
 
 
 #: how long to wait for a Dask scheduler to answer, s
@@ -100,11 +113,16 @@ class DaskExecutor:
                 self._client = Client(self._cluster)
         return self._client
 
-    def evaluate(self, problem, controller, scenarios: list[dict]) -> dict:
+    def evaluate(self, problem, controller, scenarios: list[dict], table_V=None) -> dict:
+        """Metrics of ``controller`` over ``scenarios``; ``table_V`` (V) its voltage table, when
+        it has one (it is rebuilt by its base name, :attr:`table_base`, on the workers)."""
         client = self._connect()
-        spec = (controller.name, dict(controller.params), getattr(controller, "options", {}))
+        name = controller.name if table_V is None else controller.table_base
+        spec = (name, dict(controller.params), getattr(controller, "options", {}))
         chunks = [scenarios[i:i + self.chunk] for i in range(0, len(scenarios), self.chunk)]
-        futures = [client.submit(_metrics_chunk, problem, spec, c, pure=False) for c in chunks]
+        extra = () if table_V is None else (np.asarray(table_V, float),)
+        futures = [client.submit(_metrics_chunk, problem, spec, c, *extra, pure=False)
+                   for c in chunks]
         return _merge(client.gather(futures))
 
     def close(self):

@@ -23,7 +23,8 @@ from studio.numerics.compile import compile_function
 from studio.numerics.horizon import horizon as loop_horizon
 from studio.numerics.horizon import map_scenarios, run_segmented, segment_steps
 from studio.numerics.sensitivity import sensitivity_step
-from studio.simulate import ClosedLoop, IOChain, noise_sequences, reference_for_controller
+from studio.simulate import (ClosedLoop, IOChain, noise_sequences, reference_for_controller,
+                             with_table)
 
 
 ZERO_FLOOR = 1e-9
@@ -113,11 +114,18 @@ class TuningObjective:
     quantize : {"dither", "exact"}
     jit : bool
         Compile the objective to machine code.
+    seed : int, optional
+        Sensor-noise seed (default: the problem's).
+    table_V : numpy.ndarray, optional
+        For a controller with a voltage table as its set-point path (``n_reference = 2``,
+        :func:`studio.controllers.registry.with_table_feedforward`): the table over the
+        problem's whole horizon, ``(N,)`` in V, played by every scenario; the objective's
+        (shorter) horizon plays its first samples.
     """
 
     def __init__(self, problem, controller, scaling: Scaling, scenarios: list[dict],
                  horizon_s: float | None = None, quantize: str = "dither", jit: bool = True,
-                 seed: int | None = None):
+                 seed: int | None = None, table_V: np.ndarray | None = None):
         self.problem = problem
         self.controller = controller
         self.scaling = scaling
@@ -126,6 +134,7 @@ class TuningObjective:
         self.quantize = quantize
         self.jit = jit
         self.seed = problem.seed if seed is None else seed
+        self.table_V = None if table_V is None else np.asarray(table_V, float)
         self.evaluations = 0
         self._data = None  # built on first use (compiling takes seconds)
 
@@ -140,6 +149,11 @@ class TuningObjective:
         t = np.arange(n) * p.Ts_s
         r = p.reference_m(t)
         rc = reference_for_controller(p, self.controller, t)
+        if self.table_V is not None or self.controller.n_reference != 1:
+            if self.table_V is None or self.table_V.ndim != 1 or self.table_V.size < n:
+                raise DesignError(f"tuning {self.controller.name}: its voltage table must be "
+                                  f"one row of at least {n} samples (the objective's horizon)")
+            rc = with_table(self.controller, rc, self.table_V[:n], 1)  # (2, n)
         noise, dither = noise_sequences(n, io, self.seed)
         S = len(self.scenarios)
         pp = np.stack([plant.param_vector(s) for s in self.scenarios], axis=1)
@@ -194,7 +208,8 @@ class TuningObjective:
         n, S = self._n, self._S
         C = pcs.shape[1]
         reps = C // S
-        args = [a0, np.tile(rc[None, :], (1, C)), np.tile(noise[None, :], (1, C)),
+        rcs = np.tile(rc[None, :], (1, C)) if rc.ndim == 1 else np.tile(rc, (1, C))
+        args = [a0, rcs, np.tile(noise[None, :], (1, C)),
                 np.tile(dither, (1, C)), np.tile(pp, (1, reps)), pcs]
         work = (self._step_work if kind == "plain" else self._sens_work) * C
         _, out = run_segmented(lambda L: self._horizon(kind, L, C), n,

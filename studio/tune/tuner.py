@@ -23,7 +23,8 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 from scipy import optimize
 
-from studio.controllers.registry import FILTER_ORDER, FILTER_SHAPE, build_controller
+from studio.controllers.registry import (FILTER_ORDER, FILTER_SHAPE, TABLE_HOSTS,
+                                         build_controller, with_table_feedforward)
 from studio.errors import DesignError, SolverError
 from studio.tune.objective import Scaling, TuningObjective, aggregate
 
@@ -37,7 +38,13 @@ FILTER_ORDERS = (2, 3, 4)
 
 @dataclass
 class TuneResult:
-    """Outcome of a tuning run (all errors in m, voltages in V, times in s)."""
+    """Outcome of a tuning run (all errors in m, voltages in V, times in s).
+
+    ``feedforward`` is the set-point path the feedback was tuned with: ``"inverse"`` (the
+    controller's inverse-model feedforward) or ``"optimal"`` (the nominal optimal-feedforward
+    table, :func:`tune`); with ``"optimal"``, ``params`` holds every parameter of the named
+    controller, its ``ff_*`` ones at their defaults (unused: the table replaces that model).
+    """
 
     controller: str
     options: dict
@@ -61,9 +68,13 @@ class TuneResult:
     converged: bool
     message: str
     history: list = field(default_factory=list)
+    feedforward: str = "inverse"
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        if self.feedforward == "inverse":   # the inverse model's results read as before
+            del d["feedforward"]
+        return d
 
     def summary(self) -> dict:
         """The ``--json`` object of ``studio tune``."""
@@ -73,6 +84,8 @@ class TuneResult:
         d.update({"options": self.options, "optimizer": self.optimizer,
                   "mean_rms_m": self.mean_rms_m, "constraints": self.constraints,
                   "converged": self.converged, "message": self.message})
+        if self.feedforward != "inverse":
+            d["feedforward"] = self.feedforward
         return d
 
 
@@ -85,8 +98,12 @@ def default_horizon_s(problem) -> float:
     return min(problem.reference.duration_s, 3.0 * period)
 
 
-def evaluate(problem, controller, scenarios: list[dict] | None = None, executor=None) -> dict:
+def evaluate(problem, controller, scenarios: list[dict] | None = None, executor=None,
+             table_V=None) -> dict:
     """Full-horizon closed-loop metrics with exact quantisers, per scenario.
+
+    ``table_V`` (V, ``(N,)``) is the voltage table of a controller with one
+    (:func:`studio.controllers.registry.with_table_feedforward`), played by every scenario.
 
     Returns
     -------
@@ -97,7 +114,9 @@ def evaluate(problem, controller, scenarios: list[dict] | None = None, executor=
 
     scen = scenarios if scenarios is not None else problem.scenarios()
     ex = executor or InProcessExecutor()
-    return ex.evaluate(problem, controller, scen)
+    if table_V is None:
+        return ex.evaluate(problem, controller, scen)
+    return ex.evaluate(problem, controller, scen, table_V=table_V)
 
 
 def _margins(problem, controller) -> dict:
@@ -228,7 +247,8 @@ def tune(problem, name: str, *, filter_order: int | None = None, filter_type: st
          objective: str = "worst",
          optimizer: str = "gradient", seed: int | None = None, horizon_s: float | None = None,
          max_iter: int | None = None, executor=None, progress: bool = False,
-         jit: bool = True) -> TuneResult:
+         jit: bool = True, feedforward: str = "inverse",
+         table_V: np.ndarray | None = None) -> TuneResult:
     """Tune controller ``name`` for ``problem``; see the module docstring.
 
     Parameters
@@ -252,7 +272,28 @@ def tune(problem, name: str, *, filter_order: int | None = None, filter_type: st
         Simulated time of the objective, s (default: :func:`default_horizon_s`).
     max_iter : int, optional
         Optimiser iterations (default 40 gradient, 60 PSO).
+    feedforward : {"inverse", "optimal"}
+        The set-point path the feedback is tuned with: the controller's inverse-model
+        feedforward, or a voltage table (``ff-pid``, ``pid``, ``imc``, ``imc2dof``, ``fuzzy``,
+        :func:`studio.controllers.registry.with_table_feedforward`): the optimal voltage of the
+        nominal design model (:func:`studio.tune.optimal_ff.optimal_feedforward`), computed once
+        before tuning and played by every scenario of the objective and of the evaluation.
+    table_V : numpy.ndarray, optional
+        That table, ``(N,)`` in V over the problem's horizon (default: computed here).
     """
+    if feedforward not in ("inverse", "optimal"):
+        raise DesignError(f"feedforward must be 'inverse' or 'optimal', got {feedforward!r}")
+    if feedforward == "optimal":
+        if name not in TABLE_HOSTS or name == "ff":
+            hosts = [n for n in TABLE_HOSTS if n != "ff"]
+            raise DesignError(f"controller {name!r} has no feedback to tune on a voltage table; "
+                              f"use one of {', '.join(hosts)}")
+        if table_V is None:
+            from studio.tune.optimal_ff import optimal_feedforward
+
+            table_V = optimal_feedforward(problem, scenarios=[{}]).u_cmd_V
+    elif table_V is not None:
+        raise DesignError("a voltage table (table_V) needs feedforward='optimal'")
     if objective not in ("worst", "mean"):
         raise DesignError(f"objective must be 'worst' or 'mean', got {objective!r}")
     if optimizer not in ("gradient", "pso"):
@@ -271,7 +312,7 @@ def tune(problem, name: str, *, filter_order: int | None = None, filter_type: st
             r = tune(problem, name, filter_order=n, filter_type=filter_type, objective=objective,
                      optimizer=optimizer,
                      seed=seed, horizon_s=horizon_s, max_iter=max_iter, executor=executor,
-                     progress=progress, jit=jit)
+                     progress=progress, jit=jit, feedforward=feedforward, table_V=table_V)
             if best is None or r.worst_rms_m < best.worst_rms_m:
                 best = r
         best.message += f" (filter order chosen by enumeration over {orders})"
@@ -280,6 +321,21 @@ def tune(problem, name: str, *, filter_order: int | None = None, filter_type: st
     options = {"filter_order": filter_order} if imc_family else {}
     if filter_type is not None:
         options["filter"] = filter_type
+    if feedforward == "optimal":
+        from studio.simulate import control_context
+
+        ctx = control_context(problem)
+        result = tune_factory(problem, lambda params=None: with_table_feedforward(
+                                  name, ctx, params, **options),
+                              name, options, objective=objective, optimizer=optimizer, seed=seed,
+                              horizon_s=horizon_s, max_iter=max_iter, executor=executor,
+                              progress=progress, jit=jit, table_V=table_V)
+        # the named controller's parameters (a file loadable for it): the tuned feedback ones
+        # over its defaults, the ff_* ones unused on the table
+        result.params = {**build_controller(problem, name, None, **options).params,
+                         **result.params}
+        result.feedforward = "optimal"
+        return result
     return tune_factory(problem, lambda params=None: build_controller(problem, name, params,
                                                                        **options),
                         name, options, objective=objective, optimizer=optimizer, seed=seed,
@@ -290,8 +346,10 @@ def tune(problem, name: str, *, filter_order: int | None = None, filter_type: st
 def tune_factory(problem, factory, name: str, options: dict, *, objective: str = "worst",
                  optimizer: str = "gradient", seed: int | None = None,
                  horizon_s: float | None = None, max_iter: int | None = None, executor=None,
-                 progress: bool = False, jit: bool = True) -> TuneResult:
-    """Tune the controller made by ``factory(params) -> Controller`` (see :func:`tune`)."""
+                 progress: bool = False, jit: bool = True, table_V=None) -> TuneResult:
+    """Tune the controller made by ``factory(params) -> Controller`` (see :func:`tune`);
+    ``table_V`` (V, ``(N,)``): the voltage table of a controller with one, played by every
+    scenario."""
     t0 = time.perf_counter()
     controller = factory()
     bounds = controller.tunable()
@@ -303,7 +361,8 @@ def tune_factory(problem, factory, name: str, options: dict, *, objective: str =
     if bounds:
         scaling = Scaling.from_bounds(bounds)
         obj = TuningObjective(problem, controller, scaling, scenarios,
-                              horizon_s=horizon_s or default_horizon_s(problem), jit=jit, seed=seed)
+                              horizon_s=horizon_s or default_horizon_s(problem), jit=jit, seed=seed,
+                              table_V=table_V)
         z0 = scaling.to_z(controller.params)
         try:
             start_note = ""
@@ -322,7 +381,7 @@ def tune_factory(problem, factory, name: str, options: dict, *, objective: str =
         if note:
             message = f"{message}; {note}"
         controller = factory(scaling.to_params(z))
-    ev = evaluate(problem, controller, scenarios, executor)
+    ev = evaluate(problem, controller, scenarios, executor, table_V=table_V)
     margins = _margins(problem, controller)
     cons = {"max_saturation_fraction": MAX_SATURATION_FRACTION,
             "saturation_ok": ev["saturation_fraction"] <= MAX_SATURATION_FRACTION}
