@@ -297,7 +297,7 @@ def _controller_from_args(problem, args):
     params, options = None, {}
     if args.params:
         doc = load_params(args.params, args.controller, problem,
-                          args.any_problem or args.force)
+                          args.any_problem or args.force, feedforward=args.feedforward)
         params, options = doc["params"], dict(doc["options"])
         if args.filter_order is not None:
             raise StudioError("--filter-order comes from the parameters file; drop one of them")

@@ -47,8 +47,11 @@ def add_parser(sub):
                         "ilc: a directory of the trials, with table.json (the nominal "
                         "scenario's learned table) for 'studio codegen table --table'")
     p.add_argument("--feedforward", choices=["inverse", "optimal"], default="inverse",
-                   help="ilc: the first table, the inverse-model feedforward's voltage "
-                        "(default) or the optimal voltage of the nominal design model")
+                   help="the set-point path: the inverse-model feedforward (default) or the "
+                        "optimal voltage of the nominal design model, computed once and "
+                        "played as a table by every scenario (ff-pid, pid, imc, imc2dof, "
+                        "fuzzy; --out then records feedforward = optimal, for 'studio "
+                        "simulate --params FILE --feedforward optimal'); ilc: the first table")
     p.add_argument("--trials", type=count_type(MAX_TRIALS, "MAX_TRIALS"), default=10, metavar="N",
                    help="ilc: learning trials after the first (default 10)")
     p.add_argument("--base", default="ff", metavar="NAME", choices=tuple(TABLE_HOSTS),
@@ -112,9 +115,11 @@ def run(args) -> int:
     problem = load(args)
     if args.controller == "ilc":
         return run_ilc_command(args, problem)
-    if args.feedforward != "inverse":
-        raise StudioError("--feedforward optimal is built for ilc (and studio simulate); tuning "
-                          f"{args.controller} on a voltage table is not available yet",
+    if args.feedforward != "inverse" and (args.controller not in TABLE_HOSTS
+                                          or args.controller == "ff"):
+        hosts = [n for n in TABLE_HOSTS if n != "ff"]
+        raise StudioError(f"{args.controller} has no feedback to tune on a voltage table; "
+                          f"--feedforward optimal tunes one of {', '.join(hosts)} (or ilc)",
                           where="--feedforward")
     if args.filter_order is not None and args.filter_order < 2 and args.controller in FILTER_ORDER:
         raise StudioError(f"--filter-order {args.filter_order} is below the plant's relative degree "
@@ -129,7 +134,8 @@ def run(args) -> int:
                       filter_type=args.filter_type,
                       objective=args.objective, optimizer=args.optimizer, seed=args.seed,
                       horizon_s=args.horizon_s, max_iter=args.max_iter, executor=executor,
-                      progress=sys.stderr.isatty() and not args.json)
+                      progress=sys.stderr.isatty() and not args.json,
+                      feedforward=args.feedforward)
     finally:
         if hasattr(executor, "close"):
             executor.close()
@@ -139,7 +145,8 @@ def run(args) -> int:
     if args.json:
         emit_json(result.summary())
     else:
-        print(f"{result.controller} {result.options or ''} tuned ({result.optimizer}, "
+        on = " on the optimal feedforward table" if result.feedforward == "optimal" else ""
+        print(f"{result.controller} {result.options or ''} tuned{on} ({result.optimizer}, "
               f"{result.objective} case, {result.evaluations} evaluations, {result.wall_s:.1f} s)")
         for k, v in result.params.items():
             print(f"  {k:24s} {v:.6g}")

@@ -16,7 +16,14 @@ loaded problem:
 - ``problem`` and ``problem_sha256``: the loaded problem's name and file hash.  A file tuned for
   another problem (or for an edited problem file) is refused unless ``any_problem`` is given
   (the command-line flag ``--any-problem``; ``--force``, the user's override of every refusal
-  that protects a result, implies it in ``simulate`` and ``codegen``).
+  that protects a result, implies it in ``simulate`` and ``codegen``);
+- ``result.feedforward``: absent (or ``"inverse"``) for parameters tuned with the controller's
+  inverse-model feedforward; ``"optimal"`` for feedback parameters tuned with the nominal
+  optimal-feedforward table as the set-point path (``studio tune X --feedforward optimal``).
+  Such a file is read only by a caller that plays that table (``studio simulate --params F
+  --feedforward optimal``); every other reader (``simulate`` without it, ``compare``,
+  ``codegen``) refuses it, since the parameters were not tuned for the inverse model.  Its
+  ``ff_*`` parameters are the defaults (the table replaces that model).
 """
 
 from __future__ import annotations
@@ -36,6 +43,8 @@ PROBLEM_KEYS = {"problem": str, "problem_sha256": str}
 OPTIONAL_KEYS = {"result": dict}
 #: how to use a file for another problem, quoted in the refusals
 ANY_PROBLEM_HINT = "pass --any-problem (or --force) to use it anyway"
+#: the set-point paths a file can be tuned with (``result.feedforward``)
+FEEDFORWARDS = ("inverse", "optimal")
 #: how to get a valid file, quoted in the refusals
 RETUNE_HINT = "write one with 'studio tune ... --out FILE'"
 _HASH_SHOWN = 16  # hex digits of a sha256 shown in a message
@@ -49,7 +58,7 @@ def params_document(result, problem) -> dict:
 
 
 def load_params(path: str | Path, controller: str | None = None, problem=None,
-                any_problem: bool = False) -> dict:
+                any_problem: bool = False, feedforward: str = "inverse") -> dict:
     """Read and validate a parameters file (see the module docstring for the rules).
 
     Parameters
@@ -65,6 +74,9 @@ def load_params(path: str | Path, controller: str | None = None, problem=None,
     any_problem : bool
         Accept a file tuned for another problem (the names and domains are still checked).
         A problem read from no file (empty ``sha256``) is matched by name only.
+    feedforward : {"inverse", "optimal"}
+        The set-point path the caller plays: a file tuned on the optimal table
+        (``result.feedforward = "optimal"``) is refused unless it is ``"optimal"``.
 
     Returns
     -------
@@ -82,6 +94,7 @@ def load_params(path: str | Path, controller: str | None = None, problem=None,
     cls = _check_controller(doc["controller"], controller, path)
     _check_options(doc["options"], cls, path)
     values = _numbers(doc["params"], path)
+    _check_feedforward(doc, feedforward, path)
     if problem is not None:
         if not any_problem:
             _check_problem(doc, problem, path)
@@ -193,6 +206,19 @@ def _check_options(options: dict, cls: type, path: Path) -> None:
         problem = domains[key].problem(value)
         if problem is not None:
             raise StudioError(problem, where=f"{path}: options.{key}")
+
+
+def _check_feedforward(doc: dict, feedforward: str, path: Path) -> None:
+    """A file tuned on the optimal table only for a caller that plays it."""
+    tuned = doc.get("result", {}).get("feedforward", "inverse")
+    if tuned not in FEEDFORWARDS:
+        raise StudioError(f"unknown set-point path {short_repr(tuned)}; a file is tuned with one "
+                          f"of {list(FEEDFORWARDS)}", where=f"{path}: result.feedforward")
+    if tuned == "optimal" and feedforward != "optimal":
+        raise StudioError("tuned with the optimal feedforward table as its set-point path, not "
+                          "with the inverse model; use it with --feedforward optimal (studio "
+                          "simulate), or re-tune without --feedforward optimal",
+                          where=f"{path}: result.feedforward")
 
 
 # -- parameters -------------------------------------------------------------------------------
