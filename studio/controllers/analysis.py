@@ -52,7 +52,10 @@ def controller_ss(controller: Controller, state=None, r: float = 0.0, y: float =
     -------
     control.StateSpace
         Inputs ``["r", "y"]`` (m), output ``["u"]`` (V), ``dt = Ts_s``.  The point must lie
-        inside the voltage limits, else the clipped output has zero gain.
+        inside the voltage limits, else the clipped output has zero gain.  A controller with a
+        voltage table as its set-point path (``n_reference = 2``,
+        :mod:`studio.controllers.table`) is linearised with the table's voltage held at 0 V: it
+        is an input of its own, not the reference ``r`` (m), and the loop never feeds it back.
     """
     import control
 
@@ -61,7 +64,11 @@ def controller_ss(controller: Controller, state=None, r: float = 0.0, y: float =
     st = ca.SX.sym("state", nx)
     rs, ys = ca.SX.sym("r"), ca.SX.sym("y")
     ps = ca.SX.sym("p", len(controller.param_names))
-    u, s_next = f(st, rs, ys, ps)
+    # only the first row is the reference; a table's voltage row is held (a scalar r given to a
+    # two-row input would be broadcast into the voltage row too, as metres read as volts)
+    r_in = rs if controller.n_reference == 1 else ca.vertcat(
+        rs, ca.SX.zeros(controller.n_reference - 1))
+    u, s_next = f(st, r_in, ys, ps)
     w = ca.vertcat(rs, ys)
     jac = ca.Function("lin", [st, rs, ys, ps],
                       [ca.jacobian(s_next, st), ca.jacobian(s_next, w), ca.jacobian(u, st),

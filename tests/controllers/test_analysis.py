@@ -177,3 +177,22 @@ def test_feedforward_states_are_not_loop_modes():
     assert loop_analysis(ctrl).stable
     high_gain = LinearParams(lin.M_kg, lin.D_Ns_per_m, lin.K_N_per_m, 3.5 * lin.T_N_per_V)
     assert not loop_analysis(ctrl, high_gain).stable
+
+
+def test_a_table_host_is_linearised_with_its_voltage_row_held():
+    """A controller with a voltage table (two reference rows) is analysed on its reference row
+    alone: its loop is the plain controller's.  A scalar r given to the two-row input used to be
+    broadcast into the voltage row as well (r in m read as a voltage), adding du/dv = 1 to the
+    reference path."""
+    from studio.controllers.registry import build_controller, with_table_feedforward
+    from studio.simulate import control_context
+
+    prob = load_problem("problems/tiny.toml")
+    plain = loop_analysis(build_controller(prob, "pid"))
+    host = with_table_feedforward("pid", control_context(prob))
+    assert host.n_reference == 2
+    hosted = loop_analysis(host)
+    np.testing.assert_allclose(hosted.L, plain.L, rtol=1e-12, atol=0)
+    np.testing.assert_allclose(hosted.T_ry, plain.T_ry, rtol=1e-12, atol=0)
+    K = controller_ss(host)
+    assert np.asarray(K.D).shape == (1, 2)
