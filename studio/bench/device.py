@@ -16,6 +16,7 @@ Every scenario's last device trial is written under ``<out stem>/<index>/`` (``0
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
@@ -27,6 +28,8 @@ __all__ = ["run_bench_device", "TOLERANCE"]
 
 #: the device's RMS after N trials may differ from the simulated one by this fraction
 TOLERANCE = 0.10
+#: how long a simulated run may take beyond its duration, s (it is computed, not timed)
+SIM_TIMEOUT_S = 600.0
 
 
 def run_bench_device(out_path="results/bench/device.json", force: bool = False,
@@ -65,7 +68,8 @@ def run_bench_device(out_path="results/bench/device.json", force: bool = False,
         try:
             dev = connect(sim=server)
             try:
-                session = DeviceSession(dev, problem.device_spec(), problem.Ts_s)
+                spec = dataclasses.replace(problem.device_spec(), timeout_s=SIM_TIMEOUT_S)
+                session = DeviceSession(dev, spec, problem.Ts_s)
                 got = learn_on_device(problem, session, trials=trials, design=sim.design)
                 doc = {"action": "learn", "scenario": i, "overrides": scen, **got.to_dict(),
                        "files": "0.csv is the last trial"}

@@ -9,10 +9,16 @@ problem's ``[device]`` section (:mod:`studio.device.spec`).  See :mod:`studio.de
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import sys
 
 from studio.commands._common import (
     add_force, add_json, add_problem, count_type, duration_type, load, number_type, seed_type)
+
+
+#: with --sim, how long a run or a read may take beyond its duration, s (the simulated stage
+#: is computed, some ten times slower than real time on a fast-scan problem)
+SIM_TIMEOUT_S = 600.0
 
 
 def _connection(p):
@@ -119,10 +125,13 @@ def _session(args, problem, progress):
         server.start()
     elif args.sim_scenario:
         raise StudioError("--sim-scenario needs --sim")
+    spec = problem.device_spec()
+    if server is not None:   # the simulator runs slower than real time: wait for it longer
+        spec = dataclasses.replace(spec, timeout_s=max(spec.timeout_s, SIM_TIMEOUT_S))
     try:
         dev = connect(tcp=args.tcp, usb=args.usb, sim=server)
         try:
-            yield DeviceSession(dev, problem.device_spec(), problem.Ts_s, progress)
+            yield DeviceSession(dev, spec, problem.Ts_s, progress)
         finally:
             disconnect(dev)
     finally:

@@ -49,7 +49,11 @@ class _Sim:
         return self
 
     def session(self, problem, progress=None):
-        return DeviceSession(self.dev, problem.device_spec(), problem.Ts_s, progress)
+        import dataclasses
+
+        # the simulated stage is computed, slower than real time on a loaded machine
+        spec = dataclasses.replace(problem.device_spec(), timeout_s=600.0)
+        return DeviceSession(self.dev, spec, problem.Ts_s, progress)
 
     def __exit__(self, *exc):
         try:
