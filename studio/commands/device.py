@@ -231,10 +231,20 @@ def run_learn(args) -> int:
     design = _design(args)
     say = _progress(args)
     with _session(args, problem, say) as session:
-        res = learn_on_device(problem, session, trials=args.trials, start=args.start,
-                              design=design, progress=say,
-                              target_rms_m=None if args.target_rms_nm is None
-                              else args.target_rms_nm * 1e-9)
+        try:
+            res = learn_on_device(problem, session, trials=args.trials, start=args.start,
+                                  design=design, progress=say,
+                                  target_rms_m=None if args.target_rms_nm is None
+                                  else args.target_rms_nm * 1e-9)
+        except BaseException as exc:   # write the trials played before the error, then stop
+            partial = getattr(exc, "partial_learning", None)
+            if partial is not None:
+                write_run(args.out, problem, session, partial.traces,
+                          {"action": "learn", **partial.to_dict()},
+                          table_V=partial.tables_V[partial.best], force=args.force)
+                print(f"studio device learn: {len(partial.traces)} trial(s) written to "
+                      f"{args.out} before the stop", file=sys.stderr)
+            raise
         doc = {"action": "learn", **res.to_dict()}
         path = write_run(args.out, problem, session, res.traces, doc,
                          table_V=res.tables_V[res.best], force=args.force)

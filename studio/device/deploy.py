@@ -234,7 +234,9 @@ def learn_on_device(problem, session, *, trials: int = 10, start: str = "inverse
                     design=None, target_rms_m: float | None = None, progress=None) -> LearnResult:
     """ILC trials on the device (see the module docstring); stops after ``trials`` updates,
     when a trial reaches ``target_rms_m``, or when a trial's RMS rises above
-    :data:`STOP_RISE` x the best (the table of the best trial is kept)."""
+    :data:`STOP_RISE` x the best (the table of the best trial is kept).  An error or an
+    interrupt after some trials carries them as its ``partial_learning`` (a
+    :class:`LearnResult`), so that the caller can still write them."""
     from studio.learning.ilc import run_ilc
 
     runner = _DeviceTrials(problem, session, progress)
@@ -259,13 +261,21 @@ def learn_on_device(problem, session, *, trials: int = 10, start: str = "inverse
         stopped = f"reached the target {target_rms_m * 1e9:.3g} nm RMS"
     except _Diverged as exc:
         stopped = f"diverging: {exc}; kept the best trial"
-    traces = runner.traces
-    if not traces:
+    except BaseException as exc:   # a device error, Ctrl-C: the trials played are not lost
+        if runner.traces:
+            why = str(exc)[:200] or type(exc).__name__
+            exc.partial_learning = _result(runner.traces, f"interrupted: {why}", used)
+        raise
+    if not runner.traces:
         raise StudioError("no trial was played")
+    return _result(runner.traces, stopped, used)
+
+
+def _result(traces, stopped: str, design: dict) -> "LearnResult":
     rms = [t.rms_m for t in traces]
-    used.pop("candidates", None)
-    return LearnResult(rms_m=rms, tables_V=[t.table_V for t in traces], traces=traces,
-                       best=int(np.argmin(rms)), stopped=stopped, design=used)
+    design = {k: v for k, v in design.items() if k != "candidates"}
+    return LearnResult(rms_m=rms, tables_V=[t.table_V for t in traces], traces=list(traces),
+                       best=int(np.argmin(rms)), stopped=stopped, design=design)
 
 
 class _Reached(Exception):

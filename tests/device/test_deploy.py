@@ -301,3 +301,28 @@ def _root():
     from pathlib import Path
 
     return Path(__file__).resolve().parents[2]
+
+
+@pytest.mark.slow
+def test_learn_stopped_by_a_device_error_keeps_the_trials_played(tmp_path, scan, ilc_ref,
+                                                                  capsys, monkeypatch):
+    law = tmp_path / "ilc"
+    law.mkdir()
+    (law / "scenarios.json").write_text(json.dumps({"design": ilc_ref.design.to_dict()}))
+    real_play, calls = DeviceSession.play, []
+
+    def failing_play(self, table_V, cycles=1):
+        calls.append(1)
+        if len(calls) == 3:
+            raise DeviceError("the controller answered error 555: simulated failure")
+        return real_play(self, table_V, cycles)
+
+    monkeypatch.setattr(DeviceSession, "play", failing_play)
+    out = tmp_path / "learn"
+    assert main(["device", "learn", "--problem", SCAN, "--sim", "--design", str(law),
+                 "--trials", "5", "--out", str(out)]) == 3
+    err = capsys.readouterr().err
+    assert "error 555" in err and "2 trial(s) written" in err
+    doc = json.loads((out / "device.json").read_text())
+    assert len(doc["rms_m_per_trial"]) == 2 and doc["stopped"].startswith("interrupted")
+    assert (out / "1.csv").is_file() and (out / "table.json").is_file()
