@@ -34,7 +34,9 @@ def add_parser(sub):
                    help="stage cache (default $STUDIO_CACHE_DIR/flow, else ~/.cache/piezo-studio/flow)")
     p.add_argument("--no-cache", action="store_true", help="run every stage, store nothing")
     p.add_argument("--controllers", default=None,
-                   help="comma-separated subset (default ff,ff-pid,imc,imc2dof,mimc,fuzzy)")
+                   help="comma-separated subset (default ff,ff-pid,imc,imc2dof,mimc,fuzzy); "
+                        "ilc adds iterative learning of a voltage table ([flow] ilc_trials, "
+                        "ilc_base)")
     p.add_argument("--filter-order", type=filter_order_type(), default=None, metavar="N",
                    help="IMC-family filter order (default: the comparison designs, or the problem's)")
     p.add_argument("--tune-max-iter", type=iterations_type(), default=None, metavar="N",

@@ -15,6 +15,10 @@ Stages, in order (each one's result is cached by the hash of its inputs, see
 4. ``simulate:<controller>``: the tuned controller's nominal response over the full horizon
    (CSV time series), its tracking metrics and its linearised loop (sensitivity S and
    complementary sensitivity T);
+4b. ``learn:ilc``, when ``[flow] controllers`` names ``"ilc"``: iterative learning of every
+   scenario's voltage table over ``[flow] ilc_trials`` trials on the table host ``ilc_base``
+   (:mod:`studio.flow.learning`), its last trial written as the controllers' series are and its
+   tables as ``ilc/``;
 5. ``codegen-best`` and ``codegen-dsp``: C export and verification of the best controller (the
    lowest worst-case RMS error over the scenarios, among those within the saturation limit) and of
    the feedforward the thesis ran on its DSP, checked on the thesis' DSP trajectory

@@ -6,15 +6,20 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
-from studio.controllers.registry import DESIGNABLE, THESIS_CONTROLLERS
+from studio.controllers.registry import DESIGNABLE, TABLE_HOSTS, THESIS_CONTROLLERS
 from studio.errors import StudioError
-from studio.limits import MAX_FILTER_ORDER, MAX_ITERATIONS, MAX_PARTICLES, MAX_SAMPLES
+from studio.limits import (MAX_FILTER_ORDER, MAX_ITERATIONS, MAX_PARTICLES, MAX_SAMPLES,
+                           MAX_TRIALS)
 
-__all__ = ["CONTROLLERS", "FlowOptions"]
+__all__ = ["CONTROLLERS", "ILC", "FlowOptions"]
 
 
 #: the controllers of the thesis, in the order of its Table 2
 CONTROLLERS = THESIS_CONTROLLERS
+
+#: the name of the learning "controller" in ``[flow] controllers``: not tuned, but learned over
+#: trials (:func:`studio.learning.ilc.run_ilc`) on a table host, stage ``learn:ilc``
+ILC = "ilc"
 
 
 @dataclass(frozen=True)
@@ -24,7 +29,8 @@ class FlowOptions:
     Attributes
     ----------
     controllers : tuple of str
-        Controllers to tune and compare.
+        Controllers to tune and compare; ``"ilc"`` (:data:`ILC`) adds iterative learning of a
+        voltage table over trials (stage ``learn:ilc``), not tuned and not in the comparison.
     filter_order : int or None
         IMC-family filter order (>= 2, the plant's relative degree); None: the comparison's
         designs (:data:`studio.tune.compare.DESIGNS`: slow-pole filters of order 3 for imc and
@@ -65,6 +71,12 @@ class FlowOptions:
         The model the controllers are designed on: the problem's (``[plant]``,
         ``[hysteresis]``, ``[creep]``), or the one least squares identifies from the record of
         the truth (the loop always runs on the truth, ``[truth]`` or the problem's model).
+    ilc_trials : int
+        Learning trials after the first of ``"ilc"`` (>= 1).
+    ilc_base : str
+        The controller under the learned table: one of
+        :data:`studio.controllers.registry.TABLE_HOSTS`; ``"ff"`` is the table alone (no
+        feedback), any other must be among ``controllers`` (its tuned parameters are used).
     """
 
     controllers: tuple = CONTROLLERS
@@ -85,6 +97,19 @@ class FlowOptions:
     codegen_steps: int = 10_000
     codegen_sil_horizon_s: float | None = None
     design_model: str = "nominal"
+    ilc_trials: int = 10
+    ilc_base: str = "ff"
+
+    @property
+    def tuned_controllers(self) -> tuple:
+        """The controllers that are tuned, simulated and compared: ``controllers`` without
+        :data:`ILC`."""
+        return tuple(c for c in self.controllers if c != ILC)
+
+    @property
+    def learns(self) -> bool:
+        """Whether ``controllers`` names :data:`ILC`."""
+        return ILC in self.controllers
 
     @classmethod
     def from_problem(cls, problem, **overrides) -> "FlowOptions":
@@ -110,10 +135,24 @@ class FlowOptions:
 
     def check(self) -> None:
         """Refuse settings no stage can use (one-line :class:`StudioError`)."""
-        unknown = [c for c in self.controllers if c not in DESIGNABLE]
+        unknown = [c for c in self.controllers if c not in DESIGNABLE and c != ILC]
         if unknown or not self.controllers:
             raise StudioError(f"controllers: unknown {unknown or 'none given'}; choose from "
-                              f"{list(CONTROLLERS)}")
+                              f"{list(CONTROLLERS)}, 'pid' or '{ILC}'")
+        if self.learns and not self.tuned_controllers:
+            raise StudioError(f"controllers: '{ILC}' needs at least one tuned controller beside "
+                              "it (the comparison and the C export are of tuned controllers); "
+                              "add 'ff', say")
+        if self.ilc_base not in TABLE_HOSTS:
+            raise StudioError(f"ilc_base: '{self.ilc_base}' has no set-point path for a table; "
+                              f"choose from {list(TABLE_HOSTS)}")
+        if self.learns and self.ilc_base != "ff" and self.ilc_base not in self.controllers:
+            raise StudioError(f"ilc_base '{self.ilc_base}' is a feedback controller: add it to "
+                              "controllers (its tuned parameters run under the table), or use "
+                              "'ff'")
+        if not 1 <= self.ilc_trials <= MAX_TRIALS:
+            raise StudioError(f"ilc_trials must be in [1, {MAX_TRIALS}] (the studio's limit "
+                              f"MAX_TRIALS), got {self.ilc_trials}")
         if self.filter_order is not None and self.filter_order < 2:
             raise StudioError(f"filter_order {self.filter_order} is below the plant's relative "
                               "degree (2): the IMC would be improper; use 2 or more")

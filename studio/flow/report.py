@@ -12,6 +12,10 @@ the machine that made it (paths are relative to the report or to the repository)
                                 file's metadata and in results.json, controllers.<c>.worst_scenario)
     identification/{train,validation,validation_fit}.parquet
     c/best/<prefix>/, c/dsp/<prefix>/    the exported and verified C
+    timeseries/ilc.parquet, timeseries/ilc_worst.parquet, ilc/tables.parquet, ilc/table.json
+                                with "ilc" in [flow] controllers: the last learning trial and
+                                the learned tables (:mod:`studio.flow.learning`; results.json
+                                ``ilc``)
 
 Every series is zstd-compressed Parquet (:func:`studio.outputs.write_parquet`) and its columns are
 hashed in ``manifest.json`` (``hash.timeseries``), as are ``results.json`` and each of its
@@ -77,8 +81,12 @@ def write_report(problem, options, results, runner, staging: Path, cache, t_star
     from studio.report.markdown import render_markdown
 
     series = {}
-    for name in options.controllers:
+    for name in options.tuned_controllers:
         for rel in results["controllers"][name]["timeseries"].values():
+            series[rel] = read_parquet(staging / rel)
+    learned = results.get("ilc")
+    if learned is not None:
+        for rel in (*learned["timeseries"].values(), learned["tables"]):
             series[rel] = read_parquet(staging / rel)
     records = {}
     for part in ("train", "validation"):
@@ -102,14 +110,17 @@ def write_report(problem, options, results, runner, staging: Path, cache, t_star
     (staging / "results.json").write_text(
         json.dumps(json_safe(results), indent=1, allow_nan=False) + "\n", encoding="utf-8")
 
+    seeds = {"problem": problem.seed, "record": results["identification"]["record"]["seeds"],
+             "pso": problem.seed, "sensor_noise": problem.seed, "tuning": problem.seed}
+    if learned is not None:
+        seeds["ilc_trials"] = learned["seeds"]
     stages = list(runner.records)
     stages.append({"name": "report", "key": None, "cached": False,
                    "wall_s": time.perf_counter() - t_report})
     manifest = build_manifest(
         problem=problem, stages=stages, total_wall_s=time.perf_counter() - t_start,
         results=json_safe(results), timeseries=series,
-        seeds={"problem": problem.seed, "record": results["identification"]["record"]["seeds"],
-               "pso": problem.seed, "sensor_noise": problem.seed, "tuning": problem.seed},
+        seeds=seeds,
         options=options.to_dict(), cache_dir=cache.root if cache is not None else None,
         finished_utc=datetime.now(timezone.utc).isoformat(timespec="seconds"))
     (staging / "manifest.json").write_text(

@@ -22,6 +22,9 @@ __all__ = ["FlowResult", "planned_stages", "default_out_dir", "run_flow"]
 
 FORMAT = "piezo-studio/flow-results/1"
 
+#: the stage of ``"ilc"`` in ``[flow] controllers`` (:mod:`studio.flow.learning`)
+LEARN_STAGE = "learn:ilc"
+
 
 @dataclass
 class FlowResult:
@@ -56,17 +59,19 @@ class FlowResult:
 def planned_stages(problem, options: FlowOptions) -> list[str]:
     """Names of the stages :func:`run_flow` runs, in order."""
     names = ["record", "identify-lsq", "identify-pso"]
-    names += [f"tune:{c}" for c in options.controllers]
-    names += [f"simulate:{c}" for c in options.controllers]
+    names += [f"tune:{c}" for c in options.tuned_controllers]
+    names += [f"simulate:{c}" for c in options.tuned_controllers]
+    if options.learns:
+        names.append(LEARN_STAGE)
     names += ["codegen-best"]
-    if DSP_CONTROLLER in options.controllers:
+    if DSP_CONTROLLER in options.tuned_controllers:
         names.append("codegen-dsp")
     return names + ["report"]
 
 
 #: the files and directories of a report (see :mod:`studio.flow.report`)
 _REPORT_FILES = ("REPORT.md", "report.html", "results.json", "manifest.json")
-_REPORT_DIRS = ("figures", "timeseries", "identification", "c")
+_REPORT_DIRS = ("figures", "timeseries", "identification", "c", "ilc")
 
 
 def legacy_owned(directory: Path):
@@ -183,16 +188,19 @@ def run_stages(problem, options: FlowOptions, runner: Runner, staging: Path) -> 
                                                   "tune_objective", "tune_max_iter",
                                                   "tune_horizon_s", "jit")}
     tuned, keys = {}, {}
-    for name in options.controllers:
+    for name in options.tuned_controllers:
         tuned[name], keys[name] = runner.run(
             f"tune:{name}", {"problem": tune_problem, "controller": name, "options": tune_opts},
             lambda ctx, name=name: stages.stage_tune(design, name, options, ctx))
     simulated = {}
-    for name in options.controllers:
+    for name in options.tuned_controllers:
         simulated[name], _ = runner.run(
             f"simulate:{name}", {"problem": tune_problem, "tune": keys[name]},
             lambda ctx, name=name: stages.stage_simulate(design, name, tuned[name], ctx),
             files_to="timeseries", total=2)
+    learned = None
+    if options.learns:
+        learned = run_learning(design, options, runner, tune_problem, tuned, keys)
 
     best = best_controller(tuned)
     cg_opts = {k: getattr(options, k) for k in ("codegen_precision", "codegen_steps",
@@ -231,9 +239,31 @@ def run_stages(problem, options: FlowOptions, runner: Runner, staging: Path) -> 
                                               if record["source"]["kind"] == "synthetic"
                                               else "the problem's values"),
                            "lsq": lsq, "pso": pso},
-        "controllers": {n: {"tune": tuned[n], **simulated[n]} for n in options.controllers},
+        "controllers": {n: {"tune": tuned[n], **simulated[n]}
+                        for n in options.tuned_controllers},
         "comparison": {"amplitude_m": comp.amplitude_m,
                        "rows": json_safe(comp.rows(), nonfinite="keep")},
         "best": best,
         "codegen": codegen,
+        **({"ilc": learned} if learned is not None else {}),
     }
+
+
+def run_learning(design, options: FlowOptions, runner: Runner, tune_problem: dict, tuned: dict,
+                 keys: dict) -> dict:
+    """Stage ``learn:ilc`` (:func:`studio.flow.learning.stage_learn_ilc`) through the cache.
+
+    Keyed by the design problem's inputs, the trial count, the base and (for a feedback base)
+    the key of its tuning stage; its files land in the report's ``timeseries/`` and ``ilc/``.
+    """
+    from studio.flow.learning import stage_learn_ilc
+
+    base = options.ilc_base
+    base_tuned = tuned.get(base) if base != "ff" else None
+    inputs = {"problem": tune_problem, "base": base, "trials": options.ilc_trials,
+              "base_tune": keys.get(base) if base_tuned is not None else None}
+    # "." : the stage writes timeseries/ and ilc/ itself
+    learned, _ = runner.run(LEARN_STAGE, inputs,
+                            lambda ctx: stage_learn_ilc(design, options, base_tuned, ctx),
+                            files_to=".", total=options.ilc_trials + 1)
+    return learned

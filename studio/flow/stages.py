@@ -221,6 +221,37 @@ TIMESERIES_COLUMNS = ("t_s: time (s); r_m: reference (m); x_m: true position (m)
                       "position (m); u_V: voltage at the actuator (V), held over [t_k, t_k + Ts)")
 
 
+def write_series(path: Path, sim, row: int, problem, name: str, label: str, index: int,
+                 overrides: dict) -> None:
+    """Write one scenario of a simulation as a report's time series (zstd Parquet, columns
+    ``t_s,r_m,x_m,y_m,u_V`` in s, m and V; :data:`TIMESERIES_COLUMNS`).
+
+    Parameters
+    ----------
+    path : pathlib.Path
+        The file.
+    sim : studio.simulate.SimResult
+        The simulation.
+    row : int
+        Which of its scenarios (row of ``x_m``, ``y_m``, ``u_V``).
+    problem : studio.problem.Problem
+        The problem (its name goes into the metadata).
+    name : str
+        The controller, as the file's metadata names it.
+    label : {"nominal", "worst"}
+        The scenario's role.
+    index : int
+        The scenario's index in ``problem.scenarios()``.
+    overrides : dict
+        Its plant-parameter overrides (SI units).
+    """
+    write_parquet(path, {"t_s": sim.t_s, "r_m": sim.r_m, "x_m": sim.x_m[row],
+                         "y_m": sim.y_m[row], "u_V": sim.u_V[row]},
+                  metadata={"format": TIMESERIES_FORMAT, "problem": problem.name,
+                            "controller": name, "scenario": label, "scenario_index": index,
+                            "scenario_overrides": overrides, "columns": TIMESERIES_COLUMNS})
+
+
 def worst_scenario(tuned: dict) -> int:
     """Index (in ``problem.scenarios()``) of the scenario with the largest full-horizon RMS
     tracking error of a tuning result, the one its ``worst_rms_m`` reports.
@@ -260,12 +291,7 @@ def stage_simulate(problem, name: str, tuned: dict, ctx: StageContext) -> dict:
         sim = runs["nominal"] if label == "worst" and index == 0 else simulate(
             problem, ctrl, scenarios=[scen], quantize="exact")
         runs[label] = sim
-        write_parquet(ctx.files_dir / f"{stem}.parquet",
-                      {"t_s": sim.t_s, "r_m": sim.r_m, "x_m": sim.x_m[0], "y_m": sim.y_m[0],
-                       "u_V": sim.u_V[0]},
-                      metadata={"format": TIMESERIES_FORMAT, "problem": problem.name,
-                                "controller": name, "scenario": label, "scenario_index": i,
-                                "scenario_overrides": scen, "columns": TIMESERIES_COLUMNS})
+        write_series(ctx.files_dir / f"{stem}.parquet", sim, 0, problem, name, label, i, scen)
     t = runs["nominal"].t_s
     if period is not None and period > t[-1] - t[0]:
         period = None

@@ -60,6 +60,8 @@ def build_document(problem, options, results: dict, series: dict) -> Document:
     _problem(doc, results)
     _identification(doc, results, series)
     _controllers(doc, results, series)
+    if results.get("ilc") is not None:
+        _learning(doc, results, series)
     _comparison(doc, results)
     _codegen(doc, results)
     _reproduce(doc, problem, options)
@@ -82,6 +84,13 @@ def _summary(doc, problem, results):
              "`timeseries/<controller>_worst.parquet` (zstd Parquet, float64 columns "
              "`t_s,r_m,x_m,y_m,u_V`, the scenario in the file's metadata); provenance and "
              "hashes: `manifest.json`"]
+    ilc = results.get("ilc")
+    if ilc is not None:
+        items.insert(2, f"learned voltage table (`ilc` on `{ilc['base']}`, {ilc['trials']} "
+                        f"trials): nominal RMS {_nm(ilc['nominal_rms_m'])} nm, worst "
+                        f"{_nm(ilc['worst_rms_m'])} nm (before learning: "
+                        f"{_nm(ilc['first_trial']['nominal_rms_m'])} and "
+                        f"{_nm(ilc['first_trial']['worst_rms_m'])} nm)")
     doc.add(Bullets(tuple(items)))
 
 
@@ -272,6 +281,57 @@ def _controllers(doc, results, series):
             doc.add(Figure(f"{name}_sensitivity", F.sensitivity(
                 la["f_Hz"], la["S_mag"], la["T_mag"], f"{name}: |S| and |T|"),
                 f"{name}: sensitivity and complementary sensitivity of the linearised loop."))
+
+
+def _learning(doc, results, series):
+    """Iterative learning control (``results.json`` ``ilc``, :mod:`studio.flow.learning`)."""
+    ilc = results["ilc"]
+    d = ilc["design"]
+    rms = ilc["rms_m_per_trial"]
+    n = ilc["trials"]
+    base = ("the table alone (no feedback)" if ilc["base"] == "ff" else
+            f"the table under the tuned `{ilc['base']}`")
+    doc.add(Heading(2, "Iterative learning control"))
+    q = ("no Q filter" if d["q_cutoff"] is None else
+         f"Q cutoff {fmt(d['q_cutoff'], 3)} of Nyquist ({fmt(d['q_cutoff_Hz'], 4)} Hz)")
+    doc.add(Paragraph(
+        f"A voltage table learned over {n} trials, {base}: every trial is the whole reference "
+        f"from rest, on the truth in each of the {len(ilc['scenarios'])} scenarios (each learns "
+        f"its own table, with fresh sensor noise every trial); the first table is the "
+        f"{ilc['start']} model's.  The update is the norm-optimal learning filter of the design "
+        f"model's lifted system with gain {fmt(d['gain'], 3)}, {q}, regularisation "
+        f"{fmt(d['rho_rel'], 3)} of its squared norm and a {d['shift']}-sample shift; the "
+        f"predicted contraction of the table error per trial is at most "
+        f"{fmt(max(d['contraction']), 4)} over the scenarios (below 1: monotonic convergence).  "
+        f"Series of the last trial: `{ilc['timeseries']['nominal']}` and "
+        f"`{ilc['timeseries']['worst']}`; learned tables: `{ilc['tables']}` and, as a wave-table "
+        f"file for `studio codegen table --table`, `{ilc['table_file']}`."))
+    w = ilc["worst_scenario"]
+    first_worst = rms[0].index(max(rms[0]))
+    over = ", ".join(f"{_label(k)} = {fmt(v, 6)}" for k, v in w["overrides"].items())
+    doc.add(Table(("trial", "nominal RMS (nm)", "worst RMS (nm)", "worst scenario"), (
+        ("0 (starting table)", _nm(rms[0][0]), _nm(max(rms[0])),
+         str(first_worst) + (" (nominal)" if first_worst == 0 else "")),
+        (f"{n} (last)", _nm(ilc["nominal_rms_m"]), _nm(ilc["worst_rms_m"]),
+         f"{w['index']} ({over or 'nominal'})")),
+        caption="RMS tracking error (true position) before and after learning",
+        align=("l", "r", "r", "l")))
+    rows = tuple((str(i) + (" (nominal)" if i == 0 else ""), _nm(rms[0][i]), _nm(rms[-1][i]),
+                  fmt(d["contraction"][i], 4) if i < len(d["contraction"]) else "-")
+                 for i in range(len(rms[0])))
+    doc.add(Table(("scenario", "trial 0 RMS (nm)", f"trial {n} RMS (nm)", "contraction"), rows,
+                  align=("l", "r", "r", "r")))
+    labels = ["0 (nominal)"] + [str(i) for i in range(1, len(rms[0]))]
+    doc.add(Figure("ilc_convergence", F.learning_convergence(
+        rms, labels, "Iterative learning: RMS error per trial"),
+        "RMS tracking error after every trial, one line per scenario (trial 0: the starting "
+        "table), from `results.json` (`ilc.rms_m_per_trial`)."))
+    tables = series[ilc["tables"]]
+    ts = series[ilc["timeseries"]["nominal"]]
+    doc.add(Figure("ilc_table", F.wave_table(tables["t_s"], tables["v0_V"], ts["r_m"],
+                                             "Learned voltage table, nominal scenario"),
+                   f"The nominal scenario's learned table (`{ilc['tables']}`, column `v0_V`) "
+                   f"and the reference (`{ilc['timeseries']['nominal']}`)."))
 
 
 def _accuracy_text(c):

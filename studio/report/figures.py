@@ -197,3 +197,68 @@ def comparison(rows: list[dict], title: str = "RMS tracking error: studio and th
     ax.legend(fontsize="x-small", ncols=2)
     ax.grid(True, axis="y", which="both", alpha=0.3)
     return _png(fig)
+
+
+def learning_convergence(rms_m_per_trial, labels, title: str = "Learning: convergence") -> bytes:
+    """RMS tracking error (nm, logarithmic) against the trial, one line per scenario.
+
+    Parameters
+    ----------
+    rms_m_per_trial : array_like, shape (trials + 1, S)
+        RMS of ``x - r`` over the horizon after every trial (row 0: the starting table), m.
+    labels : sequence of str
+        One label per scenario (column).
+    title : str
+        Figure title.
+    """
+    rms = np.asarray([[np.nan if v is None else v for v in row] for row in rms_m_per_trial],
+                     float)
+    fig = _figure()
+    fig.subplots_adjust(right=0.78)
+    ax = fig.add_subplot()
+    trials = np.arange(rms.shape[0])
+    for i, label in enumerate(labels):
+        ok = np.isfinite(rms[:, i]) & (rms[:, i] > 0)
+        ax.semilogy(trials[ok], 1e9 * rms[ok, i], marker=".", ms=3,
+                    lw=1.6 if i == 0 else 0.8, color="k" if i == 0 else f"C{i % 10}",
+                    label=label)
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_xlabel("trial")
+    ax.set_ylabel("RMS error (nm)")
+    ax.set_title(title)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="x-small")
+    ax.grid(True, which="both", alpha=0.3)
+    return _png(fig)
+
+
+def wave_table(t_s, table_V, r_m, title: str) -> bytes:
+    """A voltage table (V, left axis) and the reference (um, right axis) against time (s).
+
+    Parameters
+    ----------
+    t_s : array_like
+        Time, s.
+    table_V : array_like
+        The table's command at every sample, V.
+    r_m : array_like
+        Reference position, m.
+    title : str
+        Figure title.
+    """
+    fig = _figure()
+    fig.subplots_adjust(right=0.88)
+    ax = fig.add_subplot()
+    ax.plot(t_s, np.asarray(table_V, float), lw=0.9, color="C0", label="table v (V)")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("table voltage (V)", color="C0")
+    ax.set_title(title)
+    ax.grid(True, alpha=0.3)
+    ax2 = ax.twinx()
+    ax2.plot(t_s, 1e6 * np.asarray(r_m, float), lw=0.9, ls="--", color="C1",
+             label="reference r (um)")
+    ax2.set_ylabel("reference (um)", color="C1")
+    lines = ax.get_lines() + ax2.get_lines()
+    ax.legend(lines, [ln.get_label() for ln in lines], loc="upper right", fontsize="small")
+    return _png(fig)
