@@ -23,6 +23,12 @@ What ``studio tune ilc --out DIR`` writes as ``DIR/table.json`` and ``studio cod
     The problem the table was made for: its name and file hash.
 ``result``
     Free summary of how it was made (RMS values, trials...), optional.
+``start_V``, ``dv_V``
+    Optional, written by ``studio tune ilc``: the first table ``v_0`` the learning started from
+    (``n_points`` samples, V) and the learned correction ``dv`` (``n_points - shift`` samples, V),
+    so that ``table_V[:len(dv_V)] = start_V[:len(dv_V)] + dv_V`` and the rest holds the sample
+    before; ``studio codegen table --learning`` continues the learning from them.  Files
+    without them stay valid.
 
 Every reader goes through :func:`load_table_file`, which refuses anything else with a one-line
 :class:`~studio.errors.StudioError` ``"<path>: <key>: what is wrong; how to fix it"``, as
@@ -53,7 +59,10 @@ REQUIRED_KEYS = {"format": str, "source": str, "base": str, "period_s": float, "
 #: keys naming the problem the table was made for (required unless ``any_problem``)
 PROBLEM_KEYS = {"problem": str, "problem_sha256": str}
 #: informational keys
-OPTIONAL_KEYS = {"result": dict}
+OPTIONAL_KEYS = {"result": dict, "start_V": list, "dv_V": list}
+#: the optional keys holding voltages (V), with what they are
+LEARNING_KEYS = {"start_V": "the first table of the learning",
+                 "dv_V": "the learned correction"}
 #: how to get a valid file, quoted in the refusals
 REWRITE_HINT = "write one with 'studio tune ilc ... --out DIR' (DIR/table.json)"
 ANY_PROBLEM_HINT = "pass --any-problem (or --force) to use it anyway"
@@ -74,7 +83,7 @@ def _table_array(table_V) -> np.ndarray:
 
 
 def table_document(table_V, problem, *, period_s: float, source: str, base: str = "ff",
-                   result: dict | None = None) -> dict:
+                   result: dict | None = None, start_V=None, dv_V=None) -> dict:
     """The wave-table document of ``table_V`` for ``problem`` (see the module docstring).
 
     Parameters
@@ -92,16 +101,21 @@ def table_document(table_V, problem, *, period_s: float, source: str, base: str 
         :data:`studio.controllers.registry.TABLE_HOSTS`; ``"ff"``: none).
     result : dict, optional
         Free summary (RMS in m, trials, ...), JSON-able after :func:`studio.outputs.json_safe`.
+    start_V : array_like, shape (N,), optional
+        The first table of a learning run, V (with ``dv_V``).
+    dv_V : array_like, shape (N - shift,), optional
+        The learned correction, V: 1 to N samples (with ``start_V``).
 
     Returns
     -------
     dict
-        ``table_V`` as a list of floats.
+        ``table_V`` (and ``start_V``, ``dv_V``) as lists of floats.
 
     Raises
     ------
     StudioError
-        An empty or non-finite table, an unknown source or base, a non-positive period.
+        An empty or non-finite table, an unknown source or base, a non-positive period, only one
+        of ``start_V`` and ``dv_V``, or either of the wrong length.
     """
     from studio.controllers.registry import TABLE_HOSTS
 
@@ -118,6 +132,15 @@ def table_document(table_V, problem, *, period_s: float, source: str, base: str 
            "problem_sha256": problem.sha256}
     if result is not None:
         doc["result"] = dict(result)
+    if (start_V is None) != (dv_V is None):
+        raise StudioError("start_V and dv_V go together: the first table and the learned "
+                          "correction")
+    if start_V is not None:
+        start, dv = _table_array(start_V), _table_array(dv_V)
+        if start.size != v.size or dv.size > v.size:
+            raise StudioError(f"start_V holds {start.size} and dv_V {dv.size} samples for a "
+                              f"table of {v.size}; start_V needs {v.size}, dv_V at most as many")
+        doc["start_V"], doc["dv_V"] = start.tolist(), dv.tolist()
     return doc
 
 
@@ -176,7 +199,8 @@ def load_table_file(path, problem=None, any_problem: bool = False) -> dict:
     -------
     dict
         The document, with ``table_V`` as a float64 :class:`numpy.ndarray` of ``n_points``
-        samples (V) and ``period_s`` as a float (s).
+        samples (V) and ``period_s`` as a float (s); ``start_V`` and ``dv_V``, where present, as
+        float64 arrays too (V).
 
     Raises
     ------
@@ -217,6 +241,7 @@ def load_table_file(path, problem=None, any_problem: bool = False) -> dict:
     out = dict(doc)
     out["period_s"] = float(doc["period_s"])
     out["table_V"] = v
+    out.update(_check_learning(doc, path))
     return out
 
 
@@ -314,6 +339,34 @@ def _check_table(doc: dict, path: Path) -> np.ndarray:
         raise StudioError(f"says {doc['n_points']} samples but table_V holds {len(values)}; "
                           "correct n_points or the table", where=f"{path}: n_points")
     return np.array([_float(v) for v in values], dtype=np.float64)
+
+
+def _check_learning(doc: dict, path: Path) -> dict:
+    """The optional ``start_V`` and ``dv_V`` as float64 arrays (both or neither, finite numbers,
+    ``start_V`` of ``n_points`` samples, ``dv_V`` of 1 to ``n_points``)."""
+    present = [k for k in LEARNING_KEYS if k in doc]
+    if not present:
+        return {}
+    if len(present) == 1:
+        other = next(k for k in LEARNING_KEYS if k not in doc)
+        raise StudioError(f"holds {present[0]} but not {other}: {' and '.join(LEARNING_KEYS)} "
+                          f"go together; {REWRITE_HINT}", where=f"{path}: {other}")
+    out = {}
+    for key, what in LEARNING_KEYS.items():
+        values = doc[key]
+        for k, value in enumerate(values):
+            if not _is_number(value) or not math.isfinite(_float(value)):
+                raise StudioError(f"{what} must hold finite voltages (V), got {_short(value)}",
+                                  where=f"{path}: {key}[{k}]")
+        out[key] = np.array([_float(v) for v in values], dtype=np.float64)
+    n = doc["n_points"]
+    if out["start_V"].size != n:
+        raise StudioError(f"holds {out['start_V'].size} samples for a table of {n}; correct it "
+                          f"or write the table again", where=f"{path}: start_V")
+    if not 0 < out["dv_V"].size <= n:
+        raise StudioError(f"holds {out['dv_V'].size} samples; the learned correction of a table "
+                          f"of {n} holds 1 to {n}", where=f"{path}: dv_V")
+    return out
 
 
 def _check_period(doc: dict, problem, path: Path) -> None:

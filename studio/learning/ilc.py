@@ -35,7 +35,8 @@ from studio.errors import DesignError
 from studio.learning.lifted import lifted_jacobian, relative_delay
 
 __all__ = ["ILCDesign", "ILCResult", "design_ilc", "run_ilc", "q_filter_matrix",
-           "learning_filter", "MAX_ILC_SAMPLES", "GAINS", "Q_CUTOFFS", "RHOS"]
+           "learning_filter", "learning_operators", "design_jacobian", "MAX_ILC_SAMPLES",
+           "GAINS", "Q_CUTOFFS", "RHOS"]
 
 #: the longest trial the lifted design handles (dense N x N matrices: 5000 samples, 200 MB each)
 MAX_ILC_SAMPLES = 5000
@@ -155,6 +156,11 @@ class ILCResult:
     start : str
         What the first table was (``"inverse"``, ``"optimal"``, ``"zero"``).
     wall_s : float
+    start_V : numpy.ndarray, shape (S, N), optional
+        Each scenario's first table ``v_0``, what the learned correction is added to, V.
+    dv_V : numpy.ndarray, shape (S, N - shift), optional
+        Each scenario's learned correction after the last update, V: ``tables_V[:, :N - shift]
+        = start_V[:, :N - shift] + dv_V``, the rest holding sample ``N - shift - 1``.
     """
 
     controller: str
@@ -166,6 +172,8 @@ class ILCResult:
     scenarios: list
     start: str
     wall_s: float = 0.0
+    start_V: np.ndarray | None = None
+    dv_V: np.ndarray | None = None
 
     @property
     def worst_rms_m(self) -> float:
@@ -263,6 +271,27 @@ def _diverging(host, scenario: dict) -> str:
     return (f"ilc: the loop of {base} under the table diverges on {where} (its linearisation "
             f"along the first trial overflows){why}: its parameters do not stabilise this "
             "stage; give the feedback parameters that do, or learn without feedback (base ff)")
+
+
+def design_jacobian(problem, host, start_V, seed: int) -> np.ndarray:
+    """The design model's lifted matrix ``J`` (N x N, m/V) along the trajectory of the first
+    table ``start_V`` (V), with the sensor noise of seed ``seed`` (trial 0's,
+    :func:`trial_seed`): what :func:`run_ilc` derives its learning filter from."""
+    v = np.asarray(start_V, dtype=float).reshape(1, -1)
+    return _linearised(problem, host, problem.plant(), [{}], v, seed)[0]
+
+
+def learning_operators(Jd: np.ndarray, design: ILCDesign) -> tuple[np.ndarray, np.ndarray]:
+    """The learning law's matrices ``(L, Q)``, both ``(N - m) x (N - m)``, ``m = design.shift``.
+
+    ``L`` (V/m) is :func:`learning_filter` of the shifted design matrix ``Jd[m:, :N - m]``,
+    ``Q`` (dimensionless) :func:`q_filter_matrix` at ``design.q_cutoff`` (the identity for
+    None); the update is ``dv_next = Q (dv + gain L e[m:])``."""
+    n, m = Jd.shape[0], int(design.shift)
+    if not 0 <= m < n:
+        raise DesignError(f"ilc: shift {m} leaves nothing to learn in a trial of {n} samples")
+    return (learning_filter(Jd[m:, :n - m], design.rho_rel),
+            q_filter_matrix(n - m, design.q_cutoff))
 
 
 def _noise_rms(problem) -> float:
@@ -427,7 +456,7 @@ def run_ilc(problem, controller: str = "ff", params: dict | None = None, *, tria
     run = _Trials(problem, host, scen).run
     if design is None or trial_runner is None:
         res = run(tables, seeds[0])
-    Jd = _linearised(problem, host, problem.plant(), [{}], tables[:1], seeds[0])[0]
+    Jd = design_jacobian(problem, host, tables[0], seeds[0])
     if design is None:
         Js = _linearised(problem, host, problem.truth_plant(), scen, tables, seeds[0])
         e0 = [res.r_m - res.x_m[i] for i in range(S)]
@@ -443,8 +472,7 @@ def run_ilc(problem, controller: str = "ff", params: dict | None = None, *, tria
     if progress:
         progress(f"ilc trial 0 (start: {start}): worst {rms[0].max() * 1e9:.2f} nm RMS")
     m = design.shift
-    L = learning_filter(Jd[m:, :n - m], design.rho_rel)
-    Q = q_filter_matrix(n - m, design.q_cutoff)
+    L, Q = learning_operators(Jd, design)
     v_start = tables.copy()
     dv = np.zeros((S, n - m))
     for j in range(1, int(trials) + 1):
@@ -461,7 +489,7 @@ def run_ilc(problem, controller: str = "ff", params: dict | None = None, *, tria
                      f"{rms[-1][0] * 1e9:.3f} nm")
     return ILCResult(controller=controller, design=design, rms_m=np.array(rms), tables_V=tables,
                      last=res, seeds=seeds, scenarios=scen, start=start,
-                     wall_s=time.perf_counter() - t0)
+                     wall_s=time.perf_counter() - t0, start_V=v_start, dv_V=dv)
 
 
 def applied_table(problem, u_applied_V) -> np.ndarray:
@@ -476,7 +504,8 @@ def write_trials(directory, result: ILCResult, problem, force: bool = False):
     ``DIR/scenarios.json`` with the RMS of every trial, the noise seeds and the learning law, and
     ``DIR/table.json``: the nominal scenario's (index 0) learned table ``v0_V`` as a wave-table
     file (:mod:`studio.controllers.table_file`, source ``"ilc"``, base the feedback under the
-    table), for ``studio codegen table --table DIR/table.json``."""
+    table, with its first table ``start_V`` and learned correction ``dv_V``), for ``studio
+    codegen table --table DIR/table.json [--learning DIR]``."""
     from studio.controllers.table_file import table_document, table_text
     from studio.scenario_runs import write_scenario_runs
 
@@ -492,8 +521,10 @@ def write_trials(directory, result: ILCResult, problem, force: bool = False):
                "overrides": dict(result.scenarios[0]),
                "rms_m_per_trial": result.rms_m[:, 0].tolist(),
                "note": "the table after the last trial's update: what the next trial plays"}
+    learned = {} if result.start_V is None else {"start_V": result.start_V[0],
+                                                  "dv_V": result.dv_V[0]}
     wave = table_document(result.tables_V[0], problem, period_s=problem.Ts_s, source="ilc",
-                          base=result.controller, result=summary)
+                          base=result.controller, result=summary, **learned)
     return write_scenario_runs(directory, res, problem, document=doc, per_scenario=per,
                                extra_csv={"tables.csv": tables},
                                extra_text={"table.json": table_text(wave)}, force=force,
