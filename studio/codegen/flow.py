@@ -47,7 +47,8 @@ from studio.codegen.loop import check_loop, loop_check_ok, loop_time, make_loop
 from studio.codegen.paths import moved, relative_paths
 from studio.codegen.sil import CController
 from studio.codegen.sil_compare import SilComparison, sil_compare
-from studio.codegen.table_export import TableCController, TableModel, compare_table, export_table
+from studio.codegen.table_export import (TableCController, TableModel, compare_table, export_table,
+                                         table_description)
 from studio.codegen.verify import default_inputs, verify as verify_export
 from studio.errors import StudioError
 from studio.outputs import StagedDirectory, json_safe
@@ -101,6 +102,11 @@ class CodegenResult:
         Time of the whole flow, s.
     preview_samples : int
         Reference preview ``P`` of the controller: the step at sample k takes ``r(t_{k+P})``.
+    learning : dict or None
+        A table's learning law (``--learning``): its settings, memory and cost
+        (:meth:`studio.codegen.table_learning.TableLearning.to_dict`), with ``verify`` the
+        largest difference of the compiled update from the law (``max_abs_dtable_V``, 0:
+        bitwise).
     """
 
     controller: str
@@ -118,6 +124,7 @@ class CodegenResult:
     skipped: list = field(default_factory=list)
     wall_s: float = 0.0
     preview_samples: int = 0
+    learning: dict | None = None
 
     @property
     def files(self) -> list[Path]:
@@ -149,6 +156,7 @@ class CodegenResult:
             out += self.verify_result.problems
         if self.sil is not None:
             out += self.sil.problems
+        out += list((self.learning or {}).get("problems", []))
         lc = self.loop_check
         if lc is not None and not loop_check_ok(lc):
             out.append(f"the per-step loop departs from studio.simulate by "
@@ -208,6 +216,8 @@ class CodegenResult:
             "warnings": list(e.warnings),
             "wall_s": self.wall_s,
         }
+        if self.learning is not None:
+            d["learning"] = self.learning
         return relative_paths(d, e.out_dir)
 
 
@@ -234,7 +244,7 @@ def codegen(problem, controller_name: str, params=None, options: dict | None = N
             sil_horizon_s: float | None = None, check_loop_horizon_s: float | None = None,
             compilers: list[str] | None = None, callgrind_steps: int = CALLGRIND_STEPS,
             progress=None, any_problem: bool = False, table=None,
-            base: str | None = None) -> CodegenResult:
+            base: str | None = None, learning=None) -> CodegenResult:
     """Export a controller designed for a problem to C and, optionally, verify it.
 
     Parameters
@@ -282,6 +292,9 @@ def codegen(problem, controller_name: str, params=None, options: dict | None = N
     base : str, optional
         With ``controller_name="table"``: the feedback under the table (see
         :func:`codegen_table`).
+    learning : str or os.PathLike, optional
+        With ``controller_name="table"``: the ``studio tune ilc --out`` directory whose learning
+        law is exported too (see :func:`codegen_table`).
 
     Returns
     -------
@@ -304,9 +317,9 @@ def codegen(problem, controller_name: str, params=None, options: dict | None = N
         problem = load_problem(problem)
     if precision not in PRECISIONS:
         raise StudioError(f"precision {precision!r} unknown; use 'float' or 'double'")
-    if controller_name == "table" or table is not None or base is not None:
+    if controller_name == "table" or not (table is None and base is None and learning is None):
         if controller_name != "table":
-            raise StudioError(f"--table and --base belong to 'studio codegen table', not to "
+            raise StudioError(f"--table, --base and --learning belong to 'studio codegen table', not to "
                               f"'{controller_name}'")
         if filter_order is not None or options:
             raise StudioError("codegen table: the table alone has no structural options "
@@ -315,7 +328,7 @@ def codegen(problem, controller_name: str, params=None, options: dict | None = N
                              out_dir=out_dir, verify=verify, force=force, prefix=prefix,
                              sil_horizon_s=sil_horizon_s, compilers=compilers,
                              callgrind_steps=callgrind_steps, progress=progress,
-                             any_problem=any_problem, t_start=t_start)
+                             any_problem=any_problem, t_start=t_start, learning=learning)
     if isinstance(params, (str, os.PathLike)):
         from studio.tune.params_file import load_params
 
@@ -402,29 +415,6 @@ def _verify(res: CodegenResult, problem, controller, tmp: Path, sil_horizon_s, c
 TABLE_CODEGEN_BASES = ("ff",)
 
 
-def _table_description(problem, doc: dict, path: Path, base: str) -> str:
-    """Header text of an exported table: where it came from and how to play it."""
-    import textwrap
-
-    delay = problem.sensor.delay_samples
-    n = doc["n_points"]
-    paras = [f"Wave table for problem '{problem.name}' from {path.name}",
-             f"Source: {doc['source']}, learned or optimised with base '{doc['base']}'; exported "
-             f"as base '{base}' (the table alone, no feedback).  {n} samples played at "
-             f"Ts = {doc['period_s']:g} s ({n * doc['period_s']:g} s).",
-             f"Call the step once per period from the first sample of the scan: it returns the "
-             f"command v_k of sample k, clamped to [{problem.actuator.u_min_V:g}, "
-             f"{problem.actuator.u_max_V:g}] V.  The table was made for a computation delay of "
-             f"{delay} sample(s): v_k acts from t_(k+{delay}).  r_m and y_m are not used."]
-    if doc.get("problem") != problem.name or doc.get("problem_sha256") != problem.sha256:
-        paras.append(f"Made for problem '{doc.get('problem')}' (sha256 "
-                     f"{str(doc.get('problem_sha256'))[:16]}), exported for this one.")
-    lines: list[str] = []
-    for para in paras:
-        lines += textwrap.wrap(para, width=92) + [""]
-    return "\n".join(lines).rstrip()
-
-
 def played_table(table_V, n: int) -> np.ndarray:
     """The voltage ``n`` steps of the table player command, V: the table, then its last sample
     held."""
@@ -437,7 +427,8 @@ def codegen_table(problem, table, *, base: str | None = None, params=None,
                   force: bool = False, prefix: str | None = None,
                   sil_horizon_s: float | None = None, compilers: list[str] | None = None,
                   callgrind_steps: int = CALLGRIND_STEPS, progress=None,
-                  any_problem: bool = False, t_start: float | None = None) -> CodegenResult:
+                  any_problem: bool = False, t_start: float | None = None,
+                  learning=None) -> CodegenResult:
     """Export a wave table to C and, optionally, verify it (``studio codegen table``).
 
     Parameters
@@ -458,18 +449,22 @@ progress, any_problem
         As for :func:`codegen`; the default prefix is ``table``.
     t_start : float, optional
         ``time.perf_counter()`` at the start of the flow (for ``wall_s``).
+    learning : str or os.PathLike, optional
+        A ``studio tune ilc --out`` directory: export its learning law too, ``<prefix>_learn``
+        rewriting the table between trials (:mod:`studio.codegen.table_learning`); ``table``
+        defaults to its ``table.json``.  ``verify`` then checks the compiled update bitwise.
 
     Returns
     -------
     CodegenResult
-        ``controller`` ``"table"``; ``options`` the base, the table's source, file and length;
-        ``params`` empty.
+        ``controller`` ``"table"``; ``options`` the base, the table's source, file and length
+        (and the learning directory); ``params`` empty; ``learning`` the law's summary.
 
     Raises
     ------
     StudioError
         No or a bad table file, a base other than ``ff``, parameters for ``ff``, a bad output
-        directory or prefix.
+        directory or prefix, a bad or too large learning law.
     """
     from studio.controllers.registry import with_table_feedforward
     from studio.controllers.table_file import load_table_file
@@ -477,6 +472,8 @@ progress, any_problem
 
     t_start = time.perf_counter() if t_start is None else t_start
     say = progress or (lambda msg: None)
+    if table is None and learning is not None:
+        table = Path(learning) / "table.json"
     if table is None:
         raise StudioError("codegen table needs the wave-table file: --table FILE (e.g. "
                           "DIR/table.json of 'studio tune ilc --out DIR')")
@@ -494,6 +491,13 @@ progress, any_problem
                           "--params", where="--params")
     n = int(doc["n_points"])
     options = {"base": base, "source": doc["source"], "n_points": n, "table": str(path)}
+    lrn = None
+    if learning is not None:
+        from studio.codegen.table_learning import load_learning
+
+        say("rebuilding the learning law")
+        lrn = load_learning(problem, learning, doc, any_problem=any_problem, precision=precision)
+        options["learning"] = str(learning)
     out = Path(out_dir) if out_dir is not None else default_out_dir(problem, "table", precision)
     staged = StagedDirectory(out, force, what="a C module", allow_empty=True,
                              legacy_owned=legacy_owned)
@@ -507,16 +511,18 @@ progress, any_problem
         try:
             export = export_table(v, prefix, tmp, precision, problem.actuator.u_min_V,
                                   problem.actuator.u_max_V,
-                                  _table_description(problem, doc, path, base), Ts_s=problem.Ts_s)
+                                  table_description(problem, doc, path, base), Ts_s=problem.Ts_s,
+                                  learning=lrn)
         except CodegenError as exc:
             raise CodegenError(f"table {path} cannot be exported: {exc}") from None
         if doc["base"] != base:
             export = _with_warning(export, f"the table was made under base '{doc['base']}' and "
                                            f"is exported alone (base '{base}')")
-        res = CodegenResult("table", options, {}, precision, problem.name, out, export)
+        res = CodegenResult("table", options, {}, precision, problem.name, out, export,
+                            learning=None if lrn is None else lrn.to_dict(precision))
         if verify:
             _verify_table(res, problem, controller, v, tmp, sil_horizon_s, compilers,
-                          callgrind_steps, say)
+                          callgrind_steps, say, lrn)
         res.wall_s = time.perf_counter() - t_start
         res.export = moved(export, tmp, out.absolute())
         if res.verify_result is not None:
@@ -533,7 +539,7 @@ def _with_warning(export, warning: str):
 
 
 def _verify_table(res: CodegenResult, problem, controller, table_V, tmp: Path, sil_horizon_s,
-                  compilers, callgrind_steps, say) -> None:
+                  compilers, callgrind_steps, say, lrn=None) -> None:
     """The checks of :func:`_verify` for a wave table: its comparison is against the Python
     table controller (:class:`~studio.codegen.table_export.TableModel`), over more steps than
     the table (so the hold is checked too)."""
@@ -574,3 +580,10 @@ def _verify_table(res: CodegenResult, problem, controller, table_V, tmp: Path, s
         res.callgrind = instructions_per_step(export, tr.r_ctrl_m[:k], tr.y_m[:k], build_dir)
     else:
         res.skipped.append("callgrind: valgrind not found on PATH")
+    if lrn is not None:   # last: the update rewrites the table (of a copy of the library)
+        from studio.codegen.table_learning import check_learn
+
+        say("the compiled learning update against the law")
+        worst, problems = check_learn(vr.library, export.prefix, export.precision, lrn,
+                                      0.1 * problem.reference_m()[:n])
+        res.learning.update(max_abs_dtable_V=worst, problems=problems)

@@ -39,7 +39,15 @@ from studio.codegen.export import (PRECISIONS, ExportResult, _IDENT, _array_body
 from studio.codegen.floatify import find_double_usage
 from studio.codegen.verify import Comparison, output_agreement
 
-__all__ = ["TableCController", "TableModel", "compare_table", "export_table"]
+__all__ = ["PLAYER_ONLY", "TableCController", "TableModel", "compare_table", "export_table",
+           "table_description"]
+
+#: the template substitutions of the plain player (no learning law: a constant table); a
+#: :class:`studio.codegen.table_learning.TableLearning` gives the same keys for its module
+PLAYER_ONLY = {"table_const": "const ",
+               "data_note": "The module keeps no global mutable data, allocates nothing and is "
+                            "re-entrant\n * for distinct state structs.",
+               "learning_doc": "", "learning_decls": "", "learning_data": ""}
 
 
 def _table_values(table_V) -> np.ndarray:
@@ -53,7 +61,8 @@ def _table_values(table_V) -> np.ndarray:
 
 
 def export_table(table_V, prefix: str, out_dir, precision: str, u_min_V: float, u_max_V: float,
-                 description: str = "", *, Ts_s: float | None = None) -> ExportResult:
+                 description: str = "", *, Ts_s: float | None = None,
+                 learning=None) -> ExportResult:
     """Write the C module of a wave table, its host harness and its DSK skeleton.
 
     Parameters
@@ -72,6 +81,10 @@ def export_table(table_V, prefix: str, out_dir, precision: str, u_min_V: float, 
         Text for the file headers.
     Ts_s : float, optional
         Control period in s the table is played at (header and DSK timer).
+    learning : studio.codegen.table_learning.TableLearning, optional
+        A learning law to export with the table: the table becomes mutable and
+        ``<prefix>_learn`` rewrites it between trials (its ``start_V`` and ``dv_V`` must be of
+        the table's length and ``N - m``).
 
     Returns
     -------
@@ -83,7 +96,7 @@ def export_table(table_V, prefix: str, out_dir, precision: str, u_min_V: float, 
     ------
     CodegenError
         A bad prefix, precision, limits or period, or an empty or non-finite table, or a value
-        that overflows single precision in a float module.
+        that overflows single precision in a float module; a learning law for another table.
     """
     if not isinstance(prefix, str) or not _IDENT.match(prefix):
         raise CodegenError(f"prefix {prefix!r} is not a C identifier; use letters, digits and "
@@ -108,6 +121,9 @@ def export_table(table_V, prefix: str, out_dir, precision: str, u_min_V: float, 
             if float(np.float32(lim)) != lim:
                 warnings.append(f"{name} = {lim:g} V is not a single-precision number; the "
                                 "float module clamps to its rounding")
+    if learning is not None and learning.n_points != v.size:
+        raise CodegenError(f"the learning law is for a table of {learning.n_points} samples, "
+                           f"not {v.size}")
     outside = int(np.count_nonzero((v < u_min_V) | (v > u_max_V)))
     if outside:
         warnings.append(f"{outside} of {v.size} table samples lie outside [{u_min_V:g}, "
@@ -138,6 +154,7 @@ def export_table(table_V, prefix: str, out_dir, precision: str, u_min_V: float, 
         "ts_comment": (f"1/Ts of the table (Ts = {Ts_s:g} s)" if Ts_s is not None
                        else "placeholder (no period given at export), set 1/Ts of the table"),
     }
+    subs.update(PLAYER_ONLY if learning is None else learning.substitutions(prefix, precision))
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     texts = {
@@ -161,6 +178,45 @@ def export_table(table_V, prefix: str, out_dir, precision: str, u_min_V: float, 
         u_min_V=u_min_V, u_max_V=u_max_V, n_state=0, n_instructions=0,
         description=description, warnings=tuple(dict.fromkeys(warnings)),
         Ts_s=None if Ts_s is None else float(Ts_s))
+
+
+def table_description(problem, doc: dict, path: Path, base: str) -> str:
+    """Header text of an exported table: where it came from and how to play it.
+
+    Parameters
+    ----------
+    problem : studio.problem.Problem
+        The problem it is exported for (delay, voltage limits in V).
+    doc : dict
+        The wave-table file as read (:func:`studio.controllers.table_file.load_table_file`).
+    path : pathlib.Path
+        The file.
+    base : str
+        The feedback it is exported under.
+
+    Returns
+    -------
+    str
+    """
+    import textwrap
+
+    delay = problem.sensor.delay_samples
+    n = doc["n_points"]
+    paras = [f"Wave table for problem '{problem.name}' from {path.name}",
+             f"Source: {doc['source']}, learned or optimised with base '{doc['base']}'; exported "
+             f"as base '{base}' (the table alone, no feedback).  {n} samples played at "
+             f"Ts = {doc['period_s']:g} s ({n * doc['period_s']:g} s).",
+             f"Call the step once per period from the first sample of the scan: it returns the "
+             f"command v_k of sample k, clamped to [{problem.actuator.u_min_V:g}, "
+             f"{problem.actuator.u_max_V:g}] V.  The table was made for a computation delay of "
+             f"{delay} sample(s): v_k acts from t_(k+{delay}).  r_m and y_m are not used."]
+    if doc.get("problem") != problem.name or doc.get("problem_sha256") != problem.sha256:
+        paras.append(f"Made for problem '{doc.get('problem')}' (sha256 "
+                     f"{str(doc.get('problem_sha256'))[:16]}), exported for this one.")
+    lines: list[str] = []
+    for para in paras:
+        lines += textwrap.wrap(para, width=92) + [""]
+    return "\n".join(lines).rstrip()
 
 
 class TableCController:

@@ -27,7 +27,8 @@ def add_parser(sub):
                     "problem's benchmark against the Python controller, and counts its "
                     "instructions per step with callgrind.  'studio codegen table --table "
                     "FILE' exports a wave table (DIR/table.json of 'studio tune ilc --out DIR') "
-                    "as a C array played sample by sample.")
+                    "as a C array played sample by sample; with --learning DIR the ILC's "
+                    "learning law too, as a C update run between trials.")
     p.add_argument("controller", metavar="CONTROLLER",
                    help=f"one of {', '.join(CONTROLLER_NAMES)}")
     add_problem(p)
@@ -38,6 +39,10 @@ def add_parser(sub):
     p.add_argument("--table", default=None, metavar="FILE",
                    help="table: the wave-table file to export (JSON, e.g. DIR/table.json of "
                         "'studio tune ilc --out DIR')")
+    p.add_argument("--learning", default=None, metavar="DIR",
+                   help="table: also export the learning law of 'studio tune ilc --out DIR' "
+                        "(the table becomes mutable; <prefix>_learn(e) updates it between "
+                        "trials as the studio's ILC does); --table defaults to DIR/table.json")
     p.add_argument("--base", default=None, metavar="NAME", choices=tuple(TABLE_HOSTS),
                    help="table: the feedback under the table (default the file's); only ff, "
                         "the table alone, is exported")
@@ -94,7 +99,7 @@ def run(args) -> int:
                   out_dir=args.out, verify=args.verify, force=args.force, prefix=args.prefix,
                   filter_order=args.filter_order, sil_horizon_s=args.sil_horizon_s,
                   progress=progress, any_problem=args.any_problem or args.force,
-                  table=args.table, base=args.base)
+                  table=args.table, base=args.base, learning=args.learning)
     d = res.to_dict()  # paths relative to the output directory
     if args.json:
         emit_json({"out_dir": str(res.out_dir), **d})
@@ -105,6 +110,15 @@ def run(args) -> int:
         print(f"{res.controller}{opts} exported in {res.precision} to {res.out_dir} ({size})")
         for f in d["files"]:
             print(f"  {res.out_dir / f}")
+        if res.learning is not None:
+            lr = res.learning
+            print(f"  learning: gain {lr['gain']:g}, shift {lr['shift']}, Q "
+                  f"{'none' if lr['q_cutoff'] is None else lr['q_cutoff']}, {lr['n_learn']} "
+                  f"samples: {lr['memory_bytes']['total']} bytes "
+                  f"({'internal RAM' if lr['fits_internal_ram'] else 'SDRAM'}), "
+                  f"{lr['macs_per_update']} multiply-adds per update"
+                  + ("" if "max_abs_dtable_V" not in lr else
+                     f"; C update vs law {lr['max_abs_dtable_V']:.3g} V"))
         for w in d["warnings"]:
             print(f"  warning: {w}")
         if res.verify_result is not None:
