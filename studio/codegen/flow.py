@@ -319,8 +319,8 @@ def codegen(problem, controller_name: str, params=None, options: dict | None = N
         raise StudioError(f"precision {precision!r} unknown; use 'float' or 'double'")
     if controller_name == "table" or not (table is None and base is None and learning is None):
         if controller_name != "table":
-            raise StudioError(f"--table, --base and --learning belong to 'studio codegen table', not to "
-                              f"'{controller_name}'")
+            raise StudioError(f"--table, --base and --learning belong to 'studio codegen "
+                              f"table', not to '{controller_name}'")
         if filter_order is not None or options:
             raise StudioError("codegen table: the table alone has no structural options "
                               "(--filter-order)")

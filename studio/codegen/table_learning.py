@@ -348,9 +348,9 @@ def _memory_text(lrn: TableLearning, precision: str) -> str:
         where = (f"{100 * mem['total'] / C6713_IRAM_BYTES:.1f} % of the C6713's 256 KB internal "
                  "RAM: it fits there")
     else:
-        where = (f"above the C6713's 256 KB internal RAM, {100 * mem['total'] / DSK6713_SDRAM_BYTES:.1f}"
-                 " % of a DSK6713's 16 MB SDRAM: link the matrices into SDRAM (a far data "
-                 "section)")
+        share = 100 * mem["total"] / DSK6713_SDRAM_BYTES
+        where = (f"above the C6713's 256 KB internal RAM, {share:.1f} % of a DSK6713's 16 MB "
+                 "SDRAM: link the matrices into SDRAM (a far data section)")
     q = (f", Q {lrn.n_learn} x {lrn.n_learn} as many" if lrn.Q is not None
          else " (Q is the identity and is not stored)")
     return (f"Memory: L {lrn.n_learn} x {lrn.n_learn} {precision}s, "
