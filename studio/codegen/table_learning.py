@@ -304,15 +304,17 @@ def _substitutions(lrn: TableLearning, prefix: str, precision: str) -> dict:
     nl, n = lrn.n_learn, lrn.n_points
     q_text = ("no Q filter (the identity)" if lrn.Q is None
               else f"Q a zero-phase Butterworth low-pass at {lrn.q_cutoff:g} of Nyquist")
-    doc = (f"Learning (the iterative learning law of {Path(lrn.directory).name or lrn.directory}"
-           f"): the table is rewritten between trials.  After the last sample of a trial and "
-           f"before {prefix}_reset(), call {prefix}_learn(e_m) with the error e_m[k] = r_k - y_k "
-           f"(m) measured at each of the trial's {n} samples.  It updates the learned "
+    run = f"'{Path(lrn.directory).name}'" if lrn.directory else "an ILC run"
+    doc = (f"Learning (the iterative learning law of {run}): the table is rewritten between "
+           f"trials.  After the last sample of a trial and before {prefix}_reset(), call "
+           f"{prefix}_learn(e_m) with the error e_m[k] = r_k - y_k (m) measured at each of the trial's {n} samples.  It updates the learned "
            f"correction dv <- Q (dv + gain L e[m:]) (gain {lrn.gain:g}, m = {P}_SHIFT = "
            f"{lrn.shift} samples of relative delay, {q_text}) and rewrites table[k] = "
            f"v_start[k] + dv[k] for k < {P}_N_LEARN = {nl}, table[k] = table[{nl - 1}] after; it "
-           f"returns 0, or 1 and changes nothing if any e_m[k] is not finite.  "
-           + _memory_text(lrn, precision))
+           f"returns 0, or 1 and changes nothing if any e_m[k] is not finite.  Every dot product "
+           f"is summed in index order from zero, as the studio checks it bit for bit; a "
+           f"compiler allowed to reassociate floating-point sums (cl6x --fp_reassoc=on) agrees "
+           f"to their rounding only.  " + _memory_text(lrn, precision))
     data_note = ("The module allocates nothing.  The table and the learning's vectors are\n"
                  f" * module data, written only by {prefix}_learn(): never call it while a step "
                  "runs (a control\n * interrupt) nor from two threads.  The players' state "
@@ -346,7 +348,8 @@ def _memory_text(lrn: TableLearning, precision: str) -> str:
     kib = mem["total"] / 1024
     if mem["total"] <= C6713_IRAM_BYTES:
         where = (f"{100 * mem['total'] / C6713_IRAM_BYTES:.1f} % of the C6713's 256 KB internal "
-                 "RAM: it fits there")
+                 "RAM: it fits there, beside the table, the code and the stack if they leave "
+                 "room")
     else:
         share = 100 * mem["total"] / DSK6713_SDRAM_BYTES
         where = (f"above the C6713's 256 KB internal RAM, {share:.1f} % of a DSK6713's 16 MB "

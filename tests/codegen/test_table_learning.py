@@ -16,7 +16,7 @@ from studio.cli import main
 from studio.codegen.build import build_shared_library
 from studio.codegen.errors import CodegenError
 from studio.codegen.flow import codegen
-from studio.codegen.table_learning import (DSK6713_SDRAM_BYTES, TableLearnerC,
+from studio.codegen.table_learning import (DSK6713_SDRAM_BYTES, TableLearnerC, TableLearning,
                                            check_learning_size)
 from studio.controllers.registry import with_table_feedforward
 from studio.learning.ilc import (MAX_ILC_SAMPLES, ILCDesign, design_jacobian, learning_filter,
@@ -209,6 +209,16 @@ def test_learning_refusals_and_old_files(short, trials, tmp_path):
     with pytest.raises(CodegenError, match="bytes of C source"):
         check_learning_size(1400, 1398, True, "float")
     check_learning_size(250, 248, True, "double")
+    # the header states where the law fits: 300 samples with Q in float take 0.7 MB, SDRAM
+    rng = np.random.default_rng(2)
+    n, m = 300, 2
+    big = TableLearning(gain=0.5, shift=m, q_cutoff=0.3, rho_rel=1e-4,
+                        L=rng.standard_normal((n - m, n - m)), Q=np.eye(n - m),
+                        start_V=np.zeros(n), dv_V=np.zeros(n - m))
+    text = " ".join(big.substitutions("big", "float")["learning_doc"].replace("\n *", " ").split())
+    assert big.memory_bytes("float")["total"] == (2 * (n - m) ** 2 + 3 * (n - m)) * 4
+    assert "above the C6713's 256 KB internal RAM" in text and "SDRAM" in text
+    assert big.to_dict("float")["fits_internal_ram"] is False
     # a run under feedback is no law of the table alone
     fb = tmp_path / "fb"
     shutil.copytree(src, fb)
