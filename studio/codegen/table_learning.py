@@ -305,16 +305,17 @@ def _substitutions(lrn: TableLearning, prefix: str, precision: str) -> dict:
     q_text = ("no Q filter (the identity)" if lrn.Q is None
               else f"Q a zero-phase Butterworth low-pass at {lrn.q_cutoff:g} of Nyquist")
     run = f"'{Path(lrn.directory).name}'" if lrn.directory else "an ILC run"
-    doc = (f"Learning (the iterative learning law of {run}): the table is rewritten between "
-           f"trials.  After the last sample of a trial and before {prefix}_reset(), call "
-           f"{prefix}_learn(e_m) with the error e_m[k] = r_k - y_k (m) measured at each of the trial's {n} samples.  It updates the learned "
-           f"correction dv <- Q (dv + gain L e[m:]) (gain {lrn.gain:g}, m = {P}_SHIFT = "
-           f"{lrn.shift} samples of relative delay, {q_text}) and rewrites table[k] = "
-           f"v_start[k] + dv[k] for k < {P}_N_LEARN = {nl}, table[k] = table[{nl - 1}] after; it "
-           f"returns 0, or 1 and changes nothing if any e_m[k] is not finite.  Every dot product "
-           f"is summed in index order from zero, as the studio checks it bit for bit; a "
-           f"compiler allowed to reassociate floating-point sums (cl6x --fp_reassoc=on) agrees "
-           f"to their rounding only.  " + _memory_text(lrn, precision))
+    doc = " ".join([
+        f"Learning (the iterative learning law of {run}): the table is rewritten between",
+        f"trials.  After the last sample of a trial and before {prefix}_reset(), call",
+        f"{prefix}_learn(e_m) with the error e_m[k] = r_k - y_k (m) measured at each of the",
+        f"trial's {n} samples.  It updates the learned correction dv <- Q (dv + gain L e[m:])",
+        f"(gain {lrn.gain:g}, m = {P}_SHIFT = {lrn.shift} samples of relative delay, {q_text})",
+        f"and rewrites table[k] = v_start[k] + dv[k] for k < {P}_N_LEARN = {nl}, table[k] =",
+        f"table[{nl - 1}] after; it returns 0, or 1 and changes nothing if any e_m[k] is not",
+        "finite.  Every dot product is summed in index order from zero, as the studio checks it",
+        "bit for bit; a compiler allowed to reassociate floating-point sums (cl6x",
+        "--fp_reassoc=on) agrees to their rounding only.", _memory_text(lrn, precision)])
     data_note = ("The module allocates nothing.  The table and the learning's vectors are\n"
                  f" * module data, written only by {prefix}_learn(): never call it while a step "
                  "runs (a control\n * interrupt) nor from two threads.  The players' state "
