@@ -139,7 +139,11 @@ def compile_function(fn: ca.Function, jit="auto", flags=DEFAULT_FLAGS) -> ca.Fun
             tmp_lib = cache / f".{lib.name}.{os.getpid()}.tmp"
             cmd = [cc, *flags, "-shared", "-fPIC", "-o", str(tmp_lib), str(src_path), "-lm"]
             try:
-                proc = subprocess.run(cmd, capture_output=True, text=True)
+                # the compiler's own temporary files (cc1's .s, the assembler's .o) go into
+                # this directory too, which is removed whatever happens: a compiler killed by
+                # a signal leaves nothing in the user's TMPDIR
+                proc = subprocess.run(cmd, capture_output=True, text=True,
+                                      env=dict(os.environ, TMPDIR=tmp))
                 # the compiler shares the terminal's process group: a Ctrl-C kills it too, and
                 # that is a stop, not a failed compile to fall back from
                 raise_if_signalled(proc.returncode)
