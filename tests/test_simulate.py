@@ -298,3 +298,33 @@ def test_a_diverged_run_is_refused_naming_the_scenario_and_the_time():
     with pytest.raises(SolverError, match=r"pid diverged in scenario 1 \({'M_kg': 0.2}\): the "
                                           r"position is not finite from t = 0.004 s on"):
         res.require_finite("pid")
+
+
+def test_compiled_chunks_bounded_by_instructions_give_the_same_numbers(monkeypatch):
+    """A step of many sub-steps is compiled in shorter chunks (bounded instruction count):
+    the same steps grouped differently, so the same numbers to the bit."""
+    import studio.simulate as sm
+    from studio.controllers.open_loop import OpenLoopVoltage
+    from studio.numerics.compile import compiler
+    from studio.problem import load_problem
+    from studio.simulate import ClosedLoop, IOChain, control_context, noise_sequences
+
+    if compiler() is None:
+        pytest.skip("no C compiler: the loop is interpreted, there are no chunks")
+    p = load_problem("problems/scan.toml")
+    io = IOChain.from_problem(p)
+    ctrl = OpenLoopVoltage(control_context(p))
+    t = np.arange(301) * p.Ts_s
+    u = 30.0 + 10.0 * np.sin(2 * np.pi * 300.0 * t)
+    noise, dither = noise_sequences(t.size, io, 7)
+    pp, pc = p.truth_plant().param_vector(), ctrl.param_vector()
+    outs, chunks = [], []
+    for limit in (10 ** 9, 3000):
+        monkeypatch.setattr(sm, "CHUNK_INSTRUCTIONS", limit)
+        loop = ClosedLoop(p.truth_plant(), ctrl, io, p.Ts_s, substeps=2, jit=True, jit_chunk=7)
+        _, out = loop.run(u, noise, dither, pp, pc)
+        assert loop.jit_error is None
+        outs.append(np.asarray(out))
+        chunks.append(loop._chunk_steps(t.size))
+    assert chunks[0] == 7 and chunks[1] == 3000 // loop.step_function().n_instructions() < 7
+    assert np.array_equal(outs[0], outs[1])
