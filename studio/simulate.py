@@ -40,8 +40,8 @@ import numpy as np
 from studio.controllers.base import ControlContext, Controller
 from studio.controllers.table import with_table
 from studio.numerics.compile import CompileError, compile_function
-from studio.numerics.horizon import (chunked_horizon, horizon, map_scenarios, run_segmented,
-                                     segment_steps, unrolled)
+from studio.numerics.horizon import (chunk_steps, chunked_horizon, horizon, map_scenarios,
+                                     run_segmented, segment_steps, unrolled)
 
 
 @dataclass(frozen=True)
@@ -217,12 +217,6 @@ class SimResult:
         }
 
 
-#: instructions of a compiled horizon chunk at most (see :meth:`ClosedLoop._chunk_steps`): 25
-#: steps of a loop of about a thousand instructions, the size of the thesis' and the fast
-#: scan's loops at their usual sub-steps
-CHUNK_INSTRUCTIONS = 25_000
-
-
 class ClosedLoop:
     """A plant, a controller and an I/O chain, compiled into CasADi functions.
 
@@ -328,17 +322,10 @@ class ClosedLoop:
         return self._horizon[key]
 
     def _chunk_steps(self, whole: int) -> int:
-        """Steps of the compiled chunk of a horizon of ``whole`` steps (1: not compiled): at
-        most ``jit_chunk``, and at most :data:`CHUNK_INSTRUCTIONS` instructions of the step, so
-        that a step of many sub-steps does not make a chunk the compiler needs minutes for
-        (its time grows faster than the code: measured 9.5 s for a 21 000-instruction chunk,
-        over 7 min for 16 times that).  The chunking groups the same steps: any chunk length
-        gives the same numbers."""
+        """Steps per compiled chunk (1: not compiled; :func:`~studio.numerics.horizon.chunk_steps`)."""
         if not self.jit:
             return 1
-        per_step = max(1, self.step_function().n_instructions())
-        L = min(self.jit_chunk, max(1, CHUNK_INSTRUCTIONS // per_step))
-        return max(1, min(L, int(whole)))
+        return chunk_steps(self.step_function().n_instructions(), self.jit_chunk, whole)
 
     def _jit_horizon(self, n_samples: int, whole: int):
         """The compiled horizon function, or None (and :attr:`jit_error` set) if compiling fails."""

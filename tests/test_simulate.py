@@ -303,7 +303,7 @@ def test_a_diverged_run_is_refused_naming_the_scenario_and_the_time():
 def test_compiled_chunks_bounded_by_instructions_give_the_same_numbers(monkeypatch):
     """A step of many sub-steps is compiled in shorter chunks (bounded instruction count):
     the same steps grouped differently, so the same numbers to the bit."""
-    import studio.simulate as sm
+    import studio.numerics.horizon as sm
     from studio.controllers.open_loop import OpenLoopVoltage
     from studio.numerics.compile import compiler
     from studio.problem import load_problem

@@ -31,7 +31,8 @@ from studio.interrupts import stops_noted
 from studio.numerics.compile import compile_function, threads
 
 __all__ = ["horizon", "unrolled", "accumulated", "oversampled", "chunked_horizon",
-           "compiled_horizon", "map_scenarios", "SEGMENT_WORK", "segment_steps", "run_segmented"]
+           "compiled_horizon", "map_scenarios", "SEGMENT_WORK", "segment_steps", "run_segmented",
+           "chunk_steps", "CHUNK_INSTRUCTIONS"]
 
 #: SX instructions of the step times columns (scenarios) evaluated in one call of
 #: :func:`run_segmented`: measured 10 ns an instruction interpreted and 4 ns compiled on the
@@ -192,6 +193,22 @@ def compiled_horizon(step: ca.Function, n_samples: int, chunk_steps: int = 25,
     L = max(1, min(int(chunk_steps), int(n_samples)))
     chunk = compile_function(unrolled(step, L, per_step, f"{name}_chunk"), jit=True, flags=flags)
     return chunked_horizon(chunk, step, n_samples, per_step, name)
+
+
+#: instructions of a compiled horizon chunk at most (:func:`chunk_steps`): 25 steps of a loop
+#: of about a thousand instructions, the thesis' and the fast scan's at their usual sub-steps
+CHUNK_INSTRUCTIONS = 25_000
+
+
+def chunk_steps(step_instructions: int, max_steps: int, whole: int) -> int:
+    """Steps per compiled chunk of a horizon of ``whole`` steps: at most ``max_steps`` and at
+    most :data:`CHUNK_INSTRUCTIONS` instructions, so that a step of many sub-steps does not make
+    a chunk the compiler needs minutes for (its time grows faster than the code: measured 9.5 s
+    for a 21 000-instruction chunk, over 7 min for 16 times that).  Chunking groups the same
+    steps: any chunk length gives the same numbers."""
+    per_step = max(1, int(step_instructions))
+    L = min(int(max_steps), max(1, CHUNK_INSTRUCTIONS // per_step))
+    return max(1, min(L, int(whole)))
 
 
 def map_scenarios(fn: ca.Function, n_scenarios: int, n_threads: int | None = None):
