@@ -22,6 +22,27 @@ def short_repr(value, width: int = 40) -> str:
     return text if len(text) <= width else text[:width - 3] + "..."
 
 
+class DuplicateKey(Exception):
+    """A JSON object repeats a key (raised by :func:`no_duplicate_keys`)."""
+
+
+def no_duplicate_keys(pairs: list) -> dict:
+    """``object_pairs_hook`` refusing an object that repeats a key (JSON keeps the last one):
+    the parameters and wave-table files' readers."""
+    out = {}
+    for k, v in pairs:
+        if k in out:
+            raise DuplicateKey(k)
+        out[k] = v
+    return out
+
+
+def shown_key(name) -> str:
+    """A key as shown in an error's ``where``: itself if plain, else its (short) repr."""
+    plain = isinstance(name, str) and name.isprintable() and 0 < len(name) <= 64
+    return name if plain else short_repr(name)
+
+
 @dataclass(frozen=True)
 class Domain:
     """Finite numbers, above ``lower`` (strictly unless ``inclusive``).

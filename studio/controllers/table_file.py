@@ -45,6 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
+from studio.controllers.domains import DuplicateKey, no_duplicate_keys, short_repr, shown_key
 from studio.errors import StudioError
 
 __all__ = ["FORMAT", "SOURCES", "load_table_file", "table_document", "table_text",
@@ -216,7 +217,7 @@ def load_table_file(path, problem=None, any_problem: bool = False) -> dict:
         raise StudioError(f"cannot read the wave-table file ({exc.strerror})",
                           where=str(path)) from None
     try:
-        doc = json.loads(raw.decode("utf-8"), object_pairs_hook=_no_duplicates,
+        doc = json.loads(raw.decode("utf-8"), object_pairs_hook=no_duplicate_keys,
                          parse_constant=_no_constant)
     except UnicodeDecodeError as exc:
         raise StudioError(f"not UTF-8 text (offset {exc.start}); a wave-table file is UTF-8 "
@@ -226,7 +227,7 @@ def load_table_file(path, problem=None, any_problem: bool = False) -> dict:
                           where=str(path)) from None
     except RecursionError:
         raise StudioError("not valid JSON (nested too deeply)", where=str(path)) from None
-    except _DuplicateKey as exc:
+    except DuplicateKey as exc:
         raise StudioError(f"not valid: the key {_key(exc.args[0])} appears twice in an object; "
                           "keep one", where=str(path)) from None
     except _NonFinite as exc:
@@ -249,24 +250,7 @@ class _NonFinite(Exception):
     pass
 
 
-class _DuplicateKey(Exception):
-    pass
-
-
-def _no_duplicates(pairs: list) -> dict:
-    """``object_pairs_hook`` refusing an object that repeats a key (JSON keeps the last one)."""
-    out = {}
-    for k, v in pairs:
-        if k in out:
-            raise _DuplicateKey(k)
-        out[k] = v
-    return out
-
-
-def _key(name) -> str:
-    """A key as shown in ``where``: itself if plain, else its (short) repr."""
-    plain = isinstance(name, str) and name.isprintable() and 0 < len(name) <= 64
-    return name if plain else _short(name)
+_key = shown_key
 
 
 def _no_constant(name: str):
@@ -399,10 +383,7 @@ def _check_problem(doc: dict, problem, path: Path) -> None:
                           f"again, or {ANY_PROBLEM_HINT}", where=f"{path}: problem_sha256")
 
 
-def _short(value) -> str:
-    from studio.controllers.domains import short_repr
-
-    return short_repr(value)
+_short = short_repr
 
 
 def _type_name(typ: type) -> str:

@@ -31,7 +31,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from studio.controllers.domains import short_repr
+from studio.controllers.domains import (DuplicateKey, no_duplicate_keys, short_repr,
+                                      shown_key)
 from studio.errors import StudioError
 
 FORMAT = "piezo-studio/controller-params/1"
@@ -103,20 +104,6 @@ def load_params(path: str | Path, controller: str | None = None, problem=None,
 
 
 # -- the file ---------------------------------------------------------------------------------
-class _DuplicateKey(Exception):
-    pass
-
-
-def _no_duplicates(pairs: list) -> dict:
-    """``object_pairs_hook`` refusing an object that repeats a key (JSON keeps the last one)."""
-    out = {}
-    for k, v in pairs:
-        if k in out:
-            raise _DuplicateKey(k)
-        out[k] = v
-    return out
-
-
 def _read_bytes(path: Path) -> bytes:
     if not path.is_file():
         raise StudioError(f"no such parameters file; {RETUNE_HINT}", where=str(path))
@@ -137,21 +124,18 @@ def _read_json(path: Path):
                           f"a parameters file is UTF-8 JSON: {RETUNE_HINT}", where=str(path)) \
             from None
     try:
-        return json.loads(text, object_pairs_hook=_no_duplicates)
+        return json.loads(text, object_pairs_hook=no_duplicate_keys)
     except json.JSONDecodeError as exc:
         raise StudioError(f"not valid JSON ({exc.msg} at line {exc.lineno})", where=str(path)) \
             from None
     except RecursionError:
         raise StudioError("not valid JSON (nested too deeply)", where=str(path)) from None
-    except _DuplicateKey as exc:
+    except DuplicateKey as exc:
         raise StudioError(f"not valid: the key {short_repr(exc.args[0])} appears twice in an "
                           "object; keep one", where=str(path)) from None
 
 
-def _key(name) -> str:
-    """A key as shown in ``where``: itself if plain, else its (short) repr (no newline)."""
-    plain = isinstance(name, str) and name.isprintable() and 0 < len(name) <= 64
-    return name if plain else short_repr(name)
+_key = shown_key
 
 
 def _check_layout(doc, path: Path) -> None:
