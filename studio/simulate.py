@@ -20,9 +20,12 @@ not refined.  Replaying the applied voltage is the right reference for a closed 
 simulated twice with different integrators follows different noise-driven paths (the ADC rounds
 differently), whereas the plant's response to a given voltage is a deterministic quantity.
 
-The whole loop is one named CasADi function ``loop_step`` accumulated over the horizon
-(``mapaccum``) and mapped over scenarios (``map``), so thousands of closed-loop runs for tuning
-are single vectorised calls, and their exact derivatives are available to gradient-based tuning.
+The whole loop is one named CasADi function ``loop_step``; a run is that step accumulated over
+the horizon, as one compiled C loop per scenario on parallel threads
+(:class:`studio.numerics.c_loop.CLoop`) or in CasADi's interpreter (``mapaccum`` mapped over
+scenarios), to the same bit; gradient-based tuning gets its exact derivatives from the same step
+(:mod:`studio.tune.objective`).  The replay and the accuracy check live in
+:mod:`studio.replay`.
 
 Quantisers have zero derivative almost everywhere.  ``quantize="dither"`` replaces each quantiser
 by its additive-noise model (uniform error of one LSB, a fixed seeded sequence) so gradients pass
@@ -40,8 +43,10 @@ import numpy as np
 from studio.controllers.base import ControlContext, Controller
 from studio.controllers.table import with_table
 from studio.numerics.compile import CompileError, compile_function
+from studio.numerics.c_loop import CLoop
 from studio.numerics.horizon import (chunk_steps, chunked_horizon, horizon, map_scenarios,
                                      run_segmented, segment_steps, unrolled)
+from studio.replay import accuracy_check, replay  # noqa: F401  (replay: part of this API)
 
 
 @dataclass(frozen=True)
@@ -234,13 +239,15 @@ class ClosedLoop:
     integrator : {"exp", "rk4"}
         Plant integrator (see :meth:`studio.models.plant.Plant.functions`).
     jit : bool
-        Compile the loop to C (CasADi's JIT through the system C compiler, ``-O2``) in chunks of
-        ``jit_chunk`` periods, accumulated over the horizon.  The result is identical to the
-        interpreted loop (the same expression graph), about 10x faster on long horizons, at a
-        one-off compile cost of a few seconds.  If compilation fails the loop falls back to the
-        interpreter and :attr:`jit_error` says why.  Default False (interpreted).
+        :meth:`run` the whole horizon as one compiled C loop over the generated step
+        (:class:`studio.numerics.c_loop.CLoop`: the system C compiler, ``-O2``, a fraction of a
+        second once per structure, then cached), scenarios on parallel threads.  The result is
+        identical to the interpreted loop (the same instructions in the same order), 20-50x
+        faster.  If compilation fails the loop falls back to the interpreter and
+        :attr:`jit_error` says why.  Default False (interpreted).
     jit_chunk : int
-        Control periods per compiled chunk (compile time grows with it, call overhead shrinks).
+        Control periods per compiled chunk of :meth:`horizon_function` (a CasADi function of
+        the horizon, for callers that need one; compile time grows with it).
     """
 
     def __init__(self, plant, controller: Controller, io: IOChain, Ts_s: float,
@@ -261,6 +268,7 @@ class ClosedLoop:
         self.jit_error = None
         self._step = None
         self._horizon = {}
+        self._c_loop = None
 
     @property
     def n_state(self) -> int:
@@ -341,6 +349,18 @@ class ClosedLoop:
             return None
         return chunked_horizon(chunk, self.step_function(), n_samples)
 
+    def c_loop(self):
+        """The compiled C loop of :meth:`run` (None: not requested, or it failed to compile)."""
+        if not self.jit or self.jit_error is not None:
+            return None
+        if self._c_loop is None:
+            try:
+                self._c_loop = CLoop(self.step_function())
+            except CompileError as exc:  # no compiler, or it failed: the interpreter still works
+                self.jit_error = str(exc)
+                return None
+        return self._c_loop
+
     def initial_state(self) -> np.ndarray:
         w0 = np.zeros(self.n_state)
         nz = self.plant.n_state
@@ -388,105 +408,26 @@ class ClosedLoop:
         if S > 1:
             args = [np.tile(args[0][:, None], (1, S)), rc,
                     np.tile(args[2], (1, S)), np.tile(args[3], (1, S)), pp, args[5]]
-        mapped = {}
+        work = self.step_function().n_instructions() * S
+        c_loop = self.c_loop()
+        if c_loop is not None:
+            w, out = run_segmented(c_loop.make(S), n, segment_steps(n, work), args, (1, 2, 3), S)
+        else:
+            mapped = {}
 
-        def make(L):
-            if L not in mapped:
-                mapped[L] = self.scenario_function(L, S, whole=n)
-            return mapped[L]
+            def make(L):
+                if L not in mapped:
+                    mapped[L] = self.scenario_function(L, S, whole=n)
+                return mapped[L]
 
-        seg = segment_steps(n, self.step_function().n_instructions() * S, self._chunk_steps(n))
-        w, out = run_segmented(make, n, seg, args, (1, 2, 3), S)
+            seg = segment_steps(n, work, self._chunk_steps(n))
+            w, out = run_segmented(make, n, seg, args, (1, 2, 3), S)
         w = np.array(w).reshape(self.n_state, S, n).transpose(1, 0, 2)
         # mapaccum returns the state after each step; row k must hold the state at t_k
         w0 = np.broadcast_to(self.initial_state()[None, :, None], (S, self.n_state, 1))
         w = np.concatenate([w0, w[:, :, :-1]], axis=2)
         out = np.array(out).reshape(4, S, n).transpose(1, 0, 2)
         return w, out
-
-
-def replay(plant, Ts_s: float, u_V: np.ndarray, p_plant: np.ndarray, substeps: int,
-           integrator: str = "rk4") -> np.ndarray:
-    """The true position (m) of ``plant`` driven open loop by held voltages, row k at ``t_k``.
-
-    Parameters
-    ----------
-    plant : studio.models.plant.Plant
-    Ts_s : float
-        Period of the held voltage, s.
-    u_V : numpy.ndarray, shape (S, N) or (N,)
-        Voltage held over ``[t_k, t_k + Ts)``, V (a :class:`SimResult`'s ``u_V``).
-    p_plant : numpy.ndarray, shape (n_par, S) or (n_par,)
-        Plant parameters per scenario.
-    substeps : int
-        Sub-steps per period.
-    integrator : {"rk4", "exp"}
-
-    Returns
-    -------
-    numpy.ndarray, shape (S, N)
-        ``x(t_k)``; row 0 the state at rest.
-    """
-    u = np.atleast_2d(np.asarray(u_V, float))
-    pp = np.asarray(p_plant, float)
-    pp = pp[:, None] if pp.ndim == 1 else pp
-    S, n = u.shape
-    # one sub-step accumulated over the period (a loop in the generated C), not the period
-    # unrolled into hundreds of sub-steps: the same arithmetic, compiled in a fraction of the time
-    sub = plant.functions(Ts_s / substeps, 1, integrator)
-    nz = plant.n_state
-    z, up, uk = ca.SX.sym("z", nz), ca.SX.sym("u_prev"), ca.SX.sym("u")
-    p = ca.SX.sym("p", pp.shape[0])
-    zj = sub["jump"](z, uk - up, p)
-    inner = ca.Function("replay_inner", [z, uk, p], [sub["step"](z, uk, uk, p)])
-    um, pm, wm = ca.MX.sym("u"), ca.MX.sym("p", pp.shape[0]), ca.MX.sym("w", nz + 1)
-    acc = inner.mapaccum("replay_period", int(substeps))
-    jump = ca.Function("replay_jump", [z, up, uk, p], [zj, plant.position(z)])
-    zj_m, pos = jump(wm[:nz], wm[nz], um, pm)
-    z_end = acc(zj_m, ca.repmat(um, 1, int(substeps)), pm)[:, -1]
-    step = compile_function(ca.Function("replay_step", [wm, um, pm],
-                                        [ca.vertcat(z_end, um), pos]))
-    mapped = {}
-
-    def make(L):
-        if L not in mapped:
-            mapped[L] = map_scenarios(horizon(step, L, per_step=(1,), name="replay"), S)
-        return mapped[L]
-
-    # segments of about a second of work, so that Ctrl-C is seen (the same numbers as one call)
-    work = (inner.n_instructions() * int(substeps) + jump.n_instructions()) * S
-    # a mapped horizon takes the scenarios' per-step inputs side by side: (1, S * n)
-    _, x = run_segmented(make, n, segment_steps(n, work),
-                         [np.zeros((nz + 1, S)), u.reshape(1, S * n), pp], per_step=(1,),
-                         n_cols=S)
-    return np.asarray(x).reshape(S, n)
-
-
-def accuracy_check(plant, Ts_s: float, result: "SimResult", p_plant: np.ndarray,
-                   substeps: int) -> dict:
-    """Deviation of a run's true position from the converged reference replay (:func:`replay`).
-
-    Returns
-    -------
-    dict
-        ``reference`` (what it is), ``reference_substeps``, ``substeps`` (the run's),
-        ``max_abs_dx_m`` and ``rms_dx_m`` (the largest over the scenarios), and per scenario
-        ``scenario_rms_dx_m``.
-    """
-    if plant.hysteresis is not None and plant.hysteresis.kinked:
-        # RK4 on a rate with kinks is first order (measured for play operators: 1e-10 m RMS
-        # off at 568 sub-steps); the exponential integrator advances such a state exactly
-        # along the travelled path, and 16 times the run's sub-steps converge it
-        n_ref, method, integrator = 16 * substeps, "the exponential integrator", "exp"
-    else:
-        n_ref, method, integrator = plant.reference_substeps(Ts_s), "RK4", "rk4"
-    ref = replay(plant, Ts_s, result.u_V, p_plant, n_ref, integrator)
-    d = result.x_m - ref
-    rms = np.sqrt(np.mean(d ** 2, axis=1))
-    return {"reference": f"the applied voltage replayed open loop with {method}",
-            "reference_substeps": int(n_ref), "substeps": int(substeps),
-            "max_abs_dx_m": float(np.max(np.abs(d))), "rms_dx_m": float(np.max(rms)),
-            "scenario_rms_dx_m": rms.tolist()}
 
 
 def reference_for_controller(problem, controller: Controller, t_s: np.ndarray) -> np.ndarray:

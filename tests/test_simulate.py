@@ -195,12 +195,33 @@ def _loop_run(problem, jit, chunk=25, n=53):
 
 
 def test_jit_loop_is_identical_to_the_interpreter(thesis_short):
-    """Compiled in chunks of 7 periods over 53 samples (a partial last chunk, padded)."""
+    """The compiled C loop of run() gives the interpreter's numbers to the bit."""
     _, w0, out0 = _loop_run(thesis_short, jit=False)
-    loop, w1, out1 = _loop_run(thesis_short, jit=True, chunk=7)
-    assert loop.jit_error is None
+    loop, w1, out1 = _loop_run(thesis_short, jit=True)
+    assert loop.jit_error is None and loop.c_loop() is not None
     np.testing.assert_array_equal(out1, out0)
     np.testing.assert_array_equal(w1, w0)
+
+
+def test_chunked_horizon_function_is_identical_to_the_interpreter(thesis_short):
+    """horizon_function compiled in chunks of 7 periods over 53 samples (a partial last chunk,
+    padded) against the interpreted horizon."""
+    from studio.numerics.horizon import horizon
+
+    io = IOChain.from_problem(thesis_short)
+    ctrl = StaticInverse(control_context(thesis_short, io))
+    loop = ClosedLoop(thesis_short.plant(), ctrl, io, thesis_short.Ts_s, jit=True, jit_chunk=7)
+    n = 53
+    t = np.arange(n) * thesis_short.Ts_s
+    rng = np.random.default_rng(0)
+    args = [loop.initial_state(), thesis_short.reference_m(t)[None, :],
+            1e-9 * rng.standard_normal((1, n)), rng.uniform(-0.5, 0.5, (2, n)),
+            thesis_short.plant().param_vector(), ctrl.param_vector()]
+    got = loop.horizon_function(n)(*args)
+    ref = horizon(loop.step_function(), n)(*args)
+    assert loop.jit_error is None
+    for a, b in zip(got, ref):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def test_jit_falls_back_to_the_interpreter(thesis_short, monkeypatch, tmp_path):
@@ -211,7 +232,7 @@ def test_jit_falls_back_to_the_interpreter(thesis_short, monkeypatch, tmp_path):
     monkeypatch.setenv("STUDIO_CACHE_DIR", str(tmp_path))
     _, _, out0 = _loop_run(thesis_short, jit=False)
     loop, _, out1 = _loop_run(thesis_short, jit=True)
-    assert loop.jit_error is not None and "compiling loop_chunk with false failed" in loop.jit_error
+    assert loop.jit_error is not None and "compiling loop_step_loop with false failed" in loop.jit_error
     np.testing.assert_array_equal(out1, out0)
 
 

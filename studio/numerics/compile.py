@@ -30,8 +30,8 @@ import casadi as ca
 from studio.errors import StudioError
 from studio.interrupts import raise_if_signalled
 
-__all__ = ["cache_root", "compiler", "compile_function", "threads", "CompileError",
-           "DEFAULT_FLAGS"]
+__all__ = ["cache_root", "compiler", "compile_function", "build_library", "library_key",
+           "threads", "CompileError", "DEFAULT_FLAGS"]
 
 #: ``-O1``: measured 3 s to compile the identification's sensitivity step against 10-17 s at
 #: ``-O2``, for the same run time within 10 %
@@ -126,40 +126,82 @@ def compile_function(fn: ca.Function, jit="auto", flags=DEFAULT_FLAGS) -> ca.Fun
         gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
         gen.add(fn)
         gen.generate(tmp + os.sep)
-        src_path = Path(tmp) / f"{name}.c"
-        src = src_path.read_bytes()
-        h = hashlib.sha256(src)
-        h.update("\0".join([cc, *flags]).encode())
-        key = h.hexdigest()[:24]
-        if key in _LOADED:
-            return _LOADED[key]
-        cache = _jit_dir()
-        lib = cache / f"{name}_{key}.so"
-        if not lib.exists():
-            tmp_lib = cache / f".{lib.name}.{os.getpid()}.tmp"
-            cmd = [cc, *flags, "-shared", "-fPIC", "-o", str(tmp_lib), str(src_path), "-lm"]
-            try:
-                # the compiler's own temporary files (cc1's .s, the assembler's .o) go into
-                # this directory too, which is removed whatever happens: a compiler killed by
-                # a signal leaves nothing in the user's TMPDIR
-                proc = subprocess.run(cmd, capture_output=True, text=True,
-                                      env=dict(os.environ, TMPDIR=tmp))
-                # the compiler shares the terminal's process group: a Ctrl-C kills it too, and
-                # that is a stop, not a failed compile to fall back from
-                raise_if_signalled(proc.returncode)
-                message = (proc.stderr.strip().splitlines() or ["(no message)"])[0]
-                failed = proc.returncode != 0
-            except OSError as exc:  # the compiler could not be started
-                message, failed = str(exc), True
-            except BaseException:
-                tmp_lib.unlink(missing_ok=True)
-                raise
-            if failed:
-                tmp_lib.unlink(missing_ok=True)
-                if jit is True:
-                    raise CompileError(f"compiling {name} with {cc} failed: {message[:200]}")
-                return fn
-            os.replace(tmp_lib, lib)
+        src = (Path(tmp) / f"{name}.c").read_bytes()
+    key = library_key(src, cc, flags)
+    if key in _LOADED:
+        return _LOADED[key]
+    lib = build_library(name, src, flags, required=jit is True, key=key)
+    if lib is None:
+        return fn
     out = ca.external(name, str(lib))
     _LOADED[key] = out
     return out
+
+
+def library_key(src: bytes, cc: str, flags) -> str:
+    """The cache key of a shared library: sha256 of its C source, the compiler and its flags."""
+    h = hashlib.sha256(src)
+    h.update("\0".join([cc, *flags]).encode())
+    return h.hexdigest()[:24]
+
+
+def build_library(name: str, src: bytes, flags=DEFAULT_FLAGS, *, required: bool = True,
+                  key: str | None = None) -> Path | None:
+    """The shared library compiled from the C source ``src``, from the cache or built into it.
+
+    Parameters
+    ----------
+    name : str
+        Stem of the library's file name (``<name>_<key>.so``).
+    src : bytes
+        C source.
+    flags : sequence of str
+        Compiler flags (never fast-math).
+    required : bool
+        True: raise :class:`CompileError` when there is no compiler or it fails; False: return
+        None then.
+    key : str, optional
+        :func:`library_key` of the source (computed if not given).
+
+    Returns
+    -------
+    pathlib.Path or None
+    """
+    cc = compiler()
+    if cc is None:
+        if required:
+            raise CompileError("no C compiler found; install gcc or set CC")
+        return None
+    key = key or library_key(src, cc, flags)
+    cache = _jit_dir()
+    lib = cache / f"{name}_{key}.so"
+    if lib.exists():
+        return lib
+    with tempfile.TemporaryDirectory(prefix="studio-cc-") as tmp:
+        src_path = Path(tmp) / f"{name}.c"
+        src_path.write_bytes(src)
+        tmp_lib = cache / f".{lib.name}.{os.getpid()}.tmp"
+        cmd = [cc, *flags, "-shared", "-fPIC", "-o", str(tmp_lib), str(src_path), "-lm"]
+        try:
+            # the compiler's own temporary files (cc1's .s, the assembler's .o) go into this
+            # directory too, which is removed whatever happens: a compiler killed by a signal
+            # leaves nothing in the user's TMPDIR
+            proc = subprocess.run(cmd, capture_output=True, text=True,
+                                  env=dict(os.environ, TMPDIR=tmp))
+            # the compiler shares the terminal's process group: a Ctrl-C kills it too, and that
+            # is a stop, not a failed compile to fall back from
+            raise_if_signalled(proc.returncode)
+            message = (proc.stderr.strip().splitlines() or ["(no message)"])[0]
+            failed = proc.returncode != 0
+        except OSError as exc:  # the compiler could not be started
+            message, failed = str(exc), True
+        except BaseException:
+            tmp_lib.unlink(missing_ok=True)
+            raise
+        if failed:
+            tmp_lib.unlink(missing_ok=True)
+            if required:
+                raise CompileError(f"compiling {name} with {cc} failed: {message[:200]}")
+            return None
+        os.replace(tmp_lib, lib)
+    return lib

@@ -251,7 +251,7 @@ def segment_steps(n_steps: int, work_per_step: int, align: int = 1,
 
 
 def run_segmented(make, n_steps: int, seg_steps: int, args, per_step=(1, 2, 3),
-                  n_cols: int = 1) -> list:
+                  n_cols: int = 1, last_state: bool = False) -> list:
     """Evaluate a horizon function over ``n_steps`` in calls of at most ``seg_steps`` steps.
 
     Parameters
@@ -272,19 +272,24 @@ def run_segmented(make, n_steps: int, seg_steps: int, args, per_step=(1, 2, 3),
         Indices of the per-step inputs.
     n_cols : int
         Columns (scenarios) of the mapped function.
+    last_state : bool
+        ``make``'s functions return as output 0 only the state after their last step,
+        ``(nw, n_cols)`` (:meth:`studio.numerics.c_loop.CLoop.make` with ``states="last"``);
+        so does this function then.
 
     Returns
     -------
     list of numpy.ndarray
         The outputs of the whole horizon, each ``(rows, n_cols * n_steps)`` in the same layout;
-        output 0 must be the state after each step (it starts the next call).
+        output 0 must be the state after each step (it starts the next call), or the last one.
     """
     # a Ctrl-C between two calls must not come out of CasADi as a wrong-argument error
     with stops_noted():
-        return _segments(make, int(n_steps), int(seg_steps), args, per_step, int(n_cols))
+        return _segments(make, int(n_steps), int(seg_steps), args, per_step, int(n_cols),
+                         bool(last_state))
 
 
-def _segments(make, n: int, seg_steps: int, args, per_step, C: int) -> list:
+def _segments(make, n: int, seg_steps: int, args, per_step, C: int, last: bool) -> list:
     """The loop of :func:`run_segmented`."""
     if seg_steps >= n:
         return [np.asarray(o) for o in make(n)(*args)]
@@ -298,8 +303,12 @@ def _segments(make, n: int, seg_steps: int, args, per_step, C: int) -> list:
         call[0] = state
         for i, a in seq.items():
             call[i] = a[:, :, k0:k1].reshape(a.shape[0], C * (k1 - k0))
-        outs = [np.asarray(o).reshape(-1, C, k1 - k0) for o in make(k1 - k0)(*call)]
+        outs = [np.asarray(o).reshape(-1, C, 1 if last and not j else k1 - k0)
+                for j, o in enumerate(make(k1 - k0)(*call))]
         state = outs[0][:, :, -1]
         parts.append(outs)
-    return [np.concatenate([p[j] for p in parts], axis=2).reshape(parts[0][j].shape[0], C * n)
-            for j in range(len(parts[0]))]
+    joined = [np.concatenate([p[j] for p in parts], axis=2).reshape(parts[0][j].shape[0], -1)
+              for j in range(len(parts[0]))]
+    if last:
+        joined[0] = state
+    return joined

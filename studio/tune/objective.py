@@ -19,12 +19,26 @@ import casadi as ca
 import numpy as np
 
 from studio.errors import DesignError
-from studio.numerics.compile import compile_function
+from studio.numerics.c_loop import CLoop
+from studio.numerics.compile import CompileError, compile_function
 from studio.numerics.horizon import horizon as loop_horizon
 from studio.numerics.horizon import map_scenarios, run_segmented, segment_steps
 from studio.numerics.sensitivity import sensitivity_step
 from studio.simulate import (ClosedLoop, IOChain, noise_sequences, reference_for_controller,
                              with_table)
+
+
+def _c_loop(step: ca.Function, jit) -> CLoop | None:
+    """``step``'s compiled C loop, or None (``jit`` False, or no compiler / it failed with
+    ``jit="auto"``: the interpreter then gives the same numbers)."""
+    if jit is False:
+        return None
+    try:
+        return CLoop(step)
+    except CompileError:
+        if jit is True:
+            raise
+        return None
 
 
 ZERO_FLOOR = 1e-9
@@ -159,7 +173,9 @@ class TuningObjective:
         pp = np.stack([plant.param_vector(s) for s in self.scenarios], axis=1)
         step = self.loop.step_function()
         jit = "auto" if self.jit else False
-        self._step_c = compile_function(step, jit)
+        # compiled: each horizon one C loop (studio.numerics.c_loop), else the interpreter
+        self._c_loops = {"plain": _c_loop(step, jit)}
+        self._step_c = step if self._c_loops["plain"] else compile_function(step, jit)
         self._step_work = step.n_instructions()
         z = ca.MX.sym("z", len(self.scaling.names))
         pvec = self.controller.param_vector()
@@ -185,7 +201,8 @@ class TuningObjective:
         nw = self.loop.n_state
         sens = sensitivity_step(step, step.index_in("p_ctrl"), idx, mode="forward",
                                 output=(1, 0), name="loop_sens_c")
-        self._sens_c = compile_function(sens, jit)
+        self._c_loops["sens"] = _c_loop(sens, jit)
+        self._sens_c = sens if self._c_loops["sens"] else compile_function(sens, jit)
         self._sens_work = sens.n_instructions()
         self._n, self._S, self._npc, self._nw = n, S, npc, nw
         self._data = (w0, rc, noise, dither, pp, r)
@@ -212,8 +229,13 @@ class TuningObjective:
         args = [a0, rcs, np.tile(noise[None, :], (1, C)),
                 np.tile(dither, (1, C)), np.tile(pp, (1, reps)), pcs]
         work = (self._step_work if kind == "plain" else self._sens_work) * C
-        _, out = run_segmented(lambda L: self._horizon(kind, L, C), n,
-                               segment_steps(n, work), args, (1, 2, 3), C)
+        c_loop = self._c_loops[kind]
+        if c_loop is not None:  # the loop states in between are never needed here
+            _, out = run_segmented(c_loop.make(C, states="last"), n, segment_steps(n, work),
+                                   args, (1, 2, 3), C, last_state=True)
+        else:
+            _, out = run_segmented(lambda L: self._horizon(kind, L, C), n,
+                                   segment_steps(n, work), args, (1, 2, 3), C)
         return out
 
     def _costs(self, Z: np.ndarray) -> np.ndarray:
