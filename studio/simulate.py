@@ -43,7 +43,7 @@ import numpy as np
 from studio.controllers.base import ControlContext, Controller
 from studio.controllers.table import with_table
 from studio.numerics.compile import CompileError, compile_function
-from studio.numerics.c_loop import CLoop
+from studio.numerics.c_loop import C_LOOP_SEGMENT_WORK, CLoop
 from studio.numerics.horizon import (chunk_steps, chunked_horizon, horizon, map_scenarios,
                                      run_segmented, segment_steps, unrolled)
 from studio.replay import accuracy_check, replay  # noqa: F401  (replay: part of this API)
@@ -389,30 +389,39 @@ class ClosedLoop:
             raise ValueError(f"per-scenario reference must be (S={S}, {nr}, N), got {r.shape}")
         return np.concatenate(list(r), axis=1)
 
-    def run(self, r_ctrl_m, noise_m, dither, p_plant: np.ndarray, p_ctrl: np.ndarray):
+    def run(self, r_ctrl_m, noise_m, dither, p_plant: np.ndarray, p_ctrl: np.ndarray,
+            states: bool = True):
         """Numerical run; ``p_plant`` ``(n_par,)`` or ``(n_par, S)``; ``r_ctrl_m`` as in
-        :meth:`_reference_rows`.  Returns ``(w, out)`` arrays of shape ``(S, ., N)``.
+        :meth:`_reference_rows`.  Returns ``(w, out)``: ``out`` ``(S, 4, N)`` (x_m, y_m, u_V,
+        u_cmd_V), ``w`` the loop state at every sample ``(S, nw, N)``, or with
+        ``states=False`` only the state after the last step ``(S, nw)`` (no memory for the
+        states in between: what a long many-scenario run that needs only the outputs wants).
 
-        The horizon is evaluated in segments (:func:`~studio.numerics.horizon.run_segmented`) of
-        whole compiled chunks, so that Ctrl-C is seen within about a second; the numbers are
-        those of one call.
+        The horizon is evaluated in segments (:func:`~studio.numerics.horizon.run_segmented`),
+        so that Ctrl-C is seen within about a second; the numbers are those of one call.
         """
         pp = np.atleast_2d(np.asarray(p_plant, float).T).T
         if pp.ndim == 1:
             pp = pp[:, None]
         S = pp.shape[1]
-        rc = self._reference_rows(r_ctrl_m, S)
-        n = rc.shape[1] // S
-        args = [self.initial_state(), rc, np.asarray(noise_m)[None, :],
-                np.asarray(dither), pp, np.asarray(p_ctrl, float)]
-        if S > 1:
-            args = [np.tile(args[0][:, None], (1, S)), rc,
-                    np.tile(args[2], (1, S)), np.tile(args[3], (1, S)), pp, args[5]]
+        r = np.asarray(r_ctrl_m, float)
+        n = r.shape[-1]
+        noise = np.asarray(noise_m, float)[None, :]
+        dither = np.asarray(dither, float)
+        pc = np.asarray(p_ctrl, float)
+        w0 = np.tile(self.initial_state()[:, None], (1, S))
         work = self.step_function().n_instructions() * S
         c_loop = self.c_loop()
         if c_loop is not None:
-            w, out = run_segmented(c_loop.make(S), n, segment_steps(n, work), args, (1, 2, 3), S)
+            # shared per-step inputs stay one copy: the C loop reads them for every scenario
+            rc = self._reference_rows(r, 1) if r.ndim < 3 else self._reference_rows(r, S)
+            args = [w0, rc, noise, dither, pp, pc]
+            w, out = run_segmented(c_loop.make(S, "all" if states else "last"), n,
+                                   segment_steps(n, work, work=C_LOOP_SEGMENT_WORK), args,
+                                   (1, 2, 3), S, last_state=not states)
         else:
+            args = [w0, self._reference_rows(r, S), np.tile(noise, (1, S)),
+                    np.tile(dither, (1, S)), pp, pc]
             mapped = {}
 
             def make(L):
@@ -422,12 +431,18 @@ class ClosedLoop:
 
             seg = segment_steps(n, work, self._chunk_steps(n))
             w, out = run_segmented(make, n, seg, args, (1, 2, 3), S)
-        w = np.array(w).reshape(self.n_state, S, n).transpose(1, 0, 2)
-        # mapaccum returns the state after each step; row k must hold the state at t_k
-        w0 = np.broadcast_to(self.initial_state()[None, :, None], (S, self.n_state, 1))
-        w = np.concatenate([w0, w[:, :, :-1]], axis=2)
-        out = np.array(out).reshape(4, S, n).transpose(1, 0, 2)
-        return w, out
+        out = np.asarray(out).reshape(4, S, n).transpose(1, 0, 2)
+        if not states:
+            w = np.asarray(w)
+            last = (w.reshape(self.n_state, S) if c_loop is not None
+                    else w.reshape(self.n_state, S, n)[:, :, -1])
+            return last.T, out
+        w = np.asarray(w).reshape(self.n_state, S, n).transpose(1, 0, 2)
+        # the step returns the state after each step; row k must hold the state at t_k
+        w_k = np.empty_like(w)
+        w_k[:, :, 0] = self.initial_state()[None, :]
+        w_k[:, :, 1:] = w[:, :, :-1]
+        return w_k, out
 
 
 def reference_for_controller(problem, controller: Controller, t_s: np.ndarray) -> np.ndarray:

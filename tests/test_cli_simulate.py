@@ -301,6 +301,10 @@ def test_bench_sim_jit_matches_interpreter(short_problem, tmp_path, capsys):
     st = json.loads(stdout)["studio"]
     assert st["jit"], st["jit_error"]
     assert st["vm_max_abs_diff_m"] == 0.0  # the compiled loop computes the same numbers
+    d = json.loads(stdout)
+    # the hand-written C loop over the same generated step computes the studio's outputs
+    assert d["hand_c_loop"]["outputs_equal_studio"] is True
+    assert d["ratios"]["speed_vs_hand_c_loop"] > 0
 
 
 def test_bench_delegates_fail_in_one_line_when_missing(tmp_path, capsys, monkeypatch):

@@ -155,6 +155,10 @@ def _run_sim(args) -> int:
           f"(default RK45): studio {r['single_speedup_vs_pc_default']:.0f}x faster; agreement "
           f"{pc['default']['agreement_rms_m']:.2e} m RMS (tight: "
           f"{pc['tight']['agreement_rms_m']:.2e} m, {r['single_speedup_vs_pc_tight']:.0f}x)")
+    if "speed_vs_hand_c_loop" in r:
+        print(f"  hand-written C loop {result['hand_c_loop']['wall_s']:.3f} s: the studio runs at "
+              f"{100 * r['speed_vs_hand_c_loop']:.0f} % of its speed (same outputs: "
+              f"{result['hand_c_loop']['outputs_equal_studio']})")
     print(f"  targets met: {result['targets']['met']}; wrote {out}")
     return 0
 

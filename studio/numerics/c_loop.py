@@ -29,10 +29,17 @@ import numpy as np
 
 from studio.numerics.compile import build_library, threads
 
-__all__ = ["CLoop", "C_LOOP_FLAGS", "loop_source"]
+__all__ = ["CLoop", "C_LOOP_FLAGS", "C_LOOP_SEGMENT_WORK", "loop_source"]
 
-#: the loop's compiler flags: a single step is small, so ``-O2`` costs well under a second
-C_LOOP_FLAGS = ("-O2", "-ffp-contract=off")
+#: the loop's compiler flags: a single step is small, so ``-O2`` costs well under a second;
+#: without semantic interposition the compiler may inline the step into the loop of the shared
+#: library, as it would in a program (measured 30 % faster on the thesis loop)
+C_LOOP_FLAGS = ("-O2", "-ffp-contract=off", "-fno-semantic-interposition")
+
+#: instructions per call of a segmented C-loop horizon (the ``work`` of
+#: :func:`~studio.numerics.horizon.segment_steps`): measured 0.25 ns an instruction on the loop
+#: step, so a call takes about 0.25 s and a stop is still seen within a second
+C_LOOP_SEGMENT_WORK = 1_000_000_000
 
 _LOADED: dict[str, ctypes.CDLL] = {}
 

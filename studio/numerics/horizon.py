@@ -267,7 +267,8 @@ def run_segmented(make, n_steps: int, seg_steps: int, args, per_step=(1, 2, 3),
     args : sequence
         The inputs of the whole horizon, input 0 the initial state ``(nw, n_cols)``; a per-step
         input holds ``n_cols`` blocks of ``n_steps`` columns side by side (the layout of a
-        mapped horizon), the others are passed to every call unchanged.
+        mapped horizon), or one block that every column shares; the others are passed to every
+        call unchanged.
     per_step : sequence of int
         Indices of the per-step inputs.
     n_cols : int
@@ -294,7 +295,8 @@ def _segments(make, n: int, seg_steps: int, args, per_step, C: int, last: bool) 
     if seg_steps >= n:
         return [np.asarray(o) for o in make(n)(*args)]
     seq = {i: np.asarray(args[i], float) for i in per_step}
-    seq = {i: a.reshape(a.shape[0], C, n) for i, a in seq.items()}
+    # a per-step input is C blocks of n columns, or one block shared by every column
+    seq = {i: a.reshape(a.shape[0], C if a.shape[1] == C * n else 1, n) for i, a in seq.items()}
     state = np.asarray(args[0], float).reshape(-1, C)
     parts = []
     for k0 in range(0, n, int(seg_steps)):
@@ -302,7 +304,7 @@ def _segments(make, n: int, seg_steps: int, args, per_step, C: int, last: bool) 
         call = list(args)
         call[0] = state
         for i, a in seq.items():
-            call[i] = a[:, :, k0:k1].reshape(a.shape[0], C * (k1 - k0))
+            call[i] = a[:, :, k0:k1].reshape(a.shape[0], -1)
         outs = [np.asarray(o).reshape(-1, C, 1 if last and not j else k1 - k0)
                 for j, o in enumerate(make(k1 - k0)(*call))]
         state = outs[0][:, :, -1]
