@@ -58,8 +58,9 @@ from studio.errors import DataError
 from studio.identify.parameters import default_substeps, make_plant, resolve_fit, with_params
 from studio.identify.result import IdentResult
 from studio.models.plant import Plant
-from studio.numerics.compile import compile_function
-from studio.numerics.horizon import map_scenarios
+from studio.numerics.c_loop import C_LOOP_SEGMENT_WORK, CLoop
+from studio.numerics.compile import CompileError, compile_function
+from studio.numerics.horizon import map_scenarios, run_segmented, segment_steps
 from studio.numerics.sensitivity import sensitivity_step
 
 __all__ = ["OutputError", "check_record", "predict", "validate", "fit_initial_state"]
@@ -171,11 +172,33 @@ class OutputError:
         return self._sim
 
     def _aug_fn(self):
+        """``aug(X0, U0, U1, p) -> X`` (states and sensitivities after every step): one
+        compiled C loop (:class:`~studio.numerics.c_loop.CLoop`), else the step accumulated in
+        CasADi (the same numbers)."""
         if self._aug is None:
             f = sensitivity_step(self._plain_step(), 3, self.fit_idx, n_free=len(self.ic_names),
                                  name="ident_sens_step")
-            self._aug = compile_function(f, self.jit).mapaccum("ident_sens", self.N)
+            loop = self._loop_of(f)
+            if loop is not None:
+                N = self.N
+                self._aug = lambda *args: run_segmented(
+                    loop.make(1), N, segment_steps(N, f.n_instructions(),
+                                                   work=C_LOOP_SEGMENT_WORK),
+                    list(args), (1, 2), 1)[0]
+            else:
+                self._aug = compile_function(f, self.jit).mapaccum("ident_sens", self.N)
         return self._aug
+
+    def _loop_of(self, step: ca.Function):
+        """``step``'s compiled C loop, or None (no JIT wanted, or no compiler with "auto")."""
+        if self.jit is False:
+            return None
+        try:
+            return CLoop(step, per_step=(1, 2))
+        except CompileError:
+            if self.jit is True:
+                raise
+            return None
 
     def prepare(self) -> float:
         """Build (and compile) the functions now; returns the time it took (s)."""
@@ -268,10 +291,12 @@ class OutputError:
         return float(np.sqrt(np.mean((y[self.k0:] - self.y_win) ** 2)))
 
     def batch_cost(self, n_points: int, parallel: str = "thread"):
-        """``cost(P) -> rms`` for ``P`` of shape ``(n_points, n_fit)``: ONE mapped CasADi call.
+        """``cost(P) -> rms`` for ``P`` of shape ``(n_points, n_fit)``.
 
-        The horizon function (simulation over the record, then the RMS over the cost window) is
-        mapped over the points with ``Function.map``.  With ``estimate_initial_state`` the
+        The simulation over the record runs as one compiled C loop per point on threads
+        (:class:`~studio.numerics.c_loop.CLoop`), then the RMS over the cost window is one
+        mapped CasADi call; without a compiler (or ``parallel="serial"``) the whole horizon
+        function is mapped over the points with ``Function.map`` (the same numbers).  With ``estimate_initial_state`` the
         optimal constant offset (the mean residual) is removed inside the mapped function; the
         hysteresis memory stays at rest.
         """
@@ -285,24 +310,50 @@ class OutputError:
         if self.estimate_initial_state:
             # Start from the first measured sample, so the offset does not need a transient.
             z0 = ca.DM(self.z0(np.zeros(1 + self.nq)))
-        Z = self.simulator()(z0, ca.DM(self._u0), ca.DM(self._u1), pfull)
-        if self._x_only:
-            x = ca.horzcat(z0[0], Z[0, :])[self.k0:]
-        else:
-            row = ca.DM(self._row).T
-            x = ca.horzcat(row @ z0, row @ Z)[self.k0:]
-        e = x.T - ca.DM(self.y_win)
-        if self.estimate_initial_state:
-            e = e - ca.sum1(e) / e.numel()
-        rms = ca.sqrt(ca.sumsqr(e) / e.numel())
-        horizon = ca.Function("ident_horizon", [pf], [rms])
-        mapped = map_scenarios(horizon, n_points) if parallel == "thread" else horizon.map(n_points)
+        def rms_of(Z):
+            """RMS of the model (states ``Z`` after every step) against the record."""
+            if self._x_only:
+                x = ca.horzcat(z0[0], Z[0, :])[self.k0:]
+            else:
+                row = ca.DM(self._row).T
+                x = ca.horzcat(row @ z0, row @ Z)[self.k0:]
+            e = x.T - ca.DM(self.y_win)
+            if self.estimate_initial_state:
+                e = e - ca.sum1(e) / e.numel()
+            return ca.sqrt(ca.sumsqr(e) / e.numel())
+
+        loop = self._loop_of(self._plain_step()) if parallel == "thread" else None
+        if loop is None:
+            Z = self.simulator()(z0, ca.DM(self._u0), ca.DM(self._u1), pfull)
+            horizon = ca.Function("ident_horizon", [pf], [rms_of(Z)])
+            mapped = (map_scenarios(horizon, n_points) if parallel == "thread"
+                      else horizon.map(n_points))
+
+            def cost(P):
+                P = np.atleast_2d(np.asarray(P, dtype=float))
+                out = np.asarray(mapped(P.T)).ravel()
+                self.evaluations += P.shape[0]
+                return out
+
+            return cost
+        # the same expression in three parts (the parameters, the record simulated by the C
+        # loop with the points as columns on threads, the RMS), so the same numbers
+        Zs = ca.MX.sym("Z", self.nz, self.N)
+        to_full = ca.Function("ident_params", [pf], [pfull]).map(n_points)
+        to_rms = ca.Function("ident_rms", [Zs], [rms_of(Zs)]).map(n_points)
+        z0_cols = np.tile(np.asarray(z0, float), (1, n_points))
+        N, work = self.N, self._plain_step().n_instructions() * n_points
 
         def cost(P):
             P = np.atleast_2d(np.asarray(P, dtype=float))
-            out = np.asarray(mapped(P.T)).ravel()
+            if P.shape[0] != n_points:
+                raise ValueError(f"batch cost of {n_points} points, got {P.shape[0]}")
+            full = np.asarray(to_full(P.T))
+            states = run_segmented(loop.make(n_points), N,
+                                   segment_steps(N, work, work=C_LOOP_SEGMENT_WORK),
+                                   [z0_cols, self._u0, self._u1, full], (1, 2), n_points)[0]
             self.evaluations += P.shape[0]
-            return out
+            return np.asarray(to_rms(states)).ravel()
 
         return cost
 
