@@ -11,7 +11,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from studio.numerics.c_loop import CLoop
+from studio.numerics.c_loop import C_LOOP_SEGMENT_WORK, CLoop
 from studio.numerics.compile import CompileError
 from studio.numerics.horizon import horizon, map_scenarios, run_segmented, segment_steps
 
@@ -58,8 +58,10 @@ def replay(plant, Ts_s: float, u_V: np.ndarray, p_plant: np.ndarray, substeps: i
     zj_m, pos = jump(wm[:nz], wm[nz], um, pm)
     z_end = acc(zj_m, ca.repmat(um, 1, int(substeps)), pm)[:, -1]
     step = ca.Function("replay_step", [wm, um, pm], [ca.vertcat(z_end, um), pos])
+    seg_work = None
     try:
         make = CLoop(step, per_step=(1,)).make(S)
+        seg_work = C_LOOP_SEGMENT_WORK
     except CompileError:  # no compiler: the interpreter gives the same numbers
         mapped = {}
 
@@ -71,7 +73,7 @@ def replay(plant, Ts_s: float, u_V: np.ndarray, p_plant: np.ndarray, substeps: i
     # segments of about a second of work, so that Ctrl-C is seen (the same numbers as one call)
     work = (inner.n_instructions() * int(substeps) + jump.n_instructions()) * S
     # a mapped horizon takes the scenarios' per-step inputs side by side: (1, S * n)
-    _, x = run_segmented(make, n, segment_steps(n, work),
+    _, x = run_segmented(make, n, segment_steps(n, work, work=seg_work),
                          [np.zeros((nz + 1, S)), u.reshape(1, S * n), pp], per_step=(1,),
                          n_cols=S)
     return np.asarray(x).reshape(S, n)

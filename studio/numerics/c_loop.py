@@ -42,6 +42,16 @@ C_LOOP_FLAGS = ("-O2", "-ffp-contract=off", "-fno-semantic-interposition")
 C_LOOP_SEGMENT_WORK = 1_000_000_000
 
 _LOADED: dict[str, ctypes.CDLL] = {}
+_POOLS: dict[int, ThreadPoolExecutor] = {}
+
+
+def _pool(n_threads: int) -> ThreadPoolExecutor:
+    """A thread pool of ``n_threads`` workers, kept for the process (a horizon is evaluated in
+    many segments; starting threads for each would cost more than small segments take)."""
+    if n_threads not in _POOLS:
+        _POOLS[n_threads] = ThreadPoolExecutor(max_workers=n_threads,
+                                               thread_name_prefix="studio-c-loop")
+    return _POOLS[n_threads]
 
 
 def _dense(step: ca.Function) -> ca.Function:
@@ -246,8 +256,12 @@ class CLoop:
 
         t = min(threads(self.n_threads), C)
         if t > 1:
-            with ThreadPoolExecutor(max_workers=t) as pool:
-                flags = list(pool.map(run, calls))
+            # one task per thread over a contiguous share of the columns, not one per column:
+            # a segmented horizon of many columns would otherwise pay a task per column per
+            # segment (the task count growing with the square of the columns)
+            shares = [calls[i * C // t:(i + 1) * C // t] for i in range(t)]
+            flags = [f for part in _pool(t).map(lambda share: [run(c) for c in share], shares)
+                     for f in part]
         else:
             flags = [run(call) for call in calls]
         bad = [f for f in flags if f]

@@ -19,7 +19,7 @@ import casadi as ca
 import numpy as np
 
 from studio.errors import DesignError
-from studio.numerics.c_loop import CLoop
+from studio.numerics.c_loop import C_LOOP_SEGMENT_WORK, CLoop
 from studio.numerics.compile import CompileError, compile_function
 from studio.numerics.horizon import horizon as loop_horizon
 from studio.numerics.horizon import map_scenarios, run_segmented, segment_steps
@@ -231,7 +231,8 @@ class TuningObjective:
         work = (self._step_work if kind == "plain" else self._sens_work) * C
         c_loop = self._c_loops[kind]
         if c_loop is not None:  # the loop states in between are never needed here
-            _, out = run_segmented(c_loop.make(C, states="last"), n, segment_steps(n, work),
+            _, out = run_segmented(c_loop.make(C, states="last"), n,
+                                   segment_steps(n, work, work=C_LOOP_SEGMENT_WORK),
                                    args, (1, 2, 3), C, last_state=True)
         else:
             _, out = run_segmented(lambda L: self._horizon(kind, L, C), n,
