@@ -1,8 +1,8 @@
 """``studio bench``: benchmarks against peer tools, each writing one JSON result.
 
 The benchmarks live in :mod:`studio.bench`; ``sim`` has its own options here, ``identify``,
-``boucwen``, ``tune`` and ``codegen`` are dispatched to the modules that implement them
-(:data:`DELEGATES`), imported only when run.
+``boucwen``, ``tune``, ``codegen``, ``scan``, ``device`` and ``sweep`` are dispatched to the
+modules that implement them (:data:`DELEGATES`), imported only when run.
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ DELEGATES = {
     "codegen": ("studio.bench.codegen", "run_bench_codegen"),
     "scan": ("studio.bench.scan", "run_bench_scan"),
     "device": ("studio.bench.device", "run_bench_device"),
+    "sweep": ("studio.bench.sweep", "run_bench_sweep"),
 }
 
 DEFAULT_DIR = Path("results") / "bench"
@@ -65,7 +66,7 @@ def add_parser(subparsers):
     p = subparsers.add_parser("bench", help="benchmarks against peer tools (JSON results)",
                               description="Benchmarks: sim (the studio's simulation against "
                                           "python-control), identify, boucwen, tune, codegen, "
-                                          "scan.")
+                                          "scan, device, sweep.")
     sub = p.add_subparsers(dest="bench", metavar="BENCH")
     s = sub.add_parser("sim", help="closed-loop benchmark simulation vs python-control",
                        description="The thesis benchmark simulated by the studio (one "
@@ -100,7 +101,9 @@ def add_parser(subparsers):
              "scan": "fast periodic scan: ilc and rc against fixed-structure loops "
                      "(--max-iter: ILC trials)",
              "device": "ILC on the GCS device simulator through PIPython against the "
-                       "simulated trials (--max-iter: trials)"}
+                       "simulated trials (--max-iter: trials)",
+             "sweep": "1000-scenario Monte-Carlo sweep: local Dask cluster against in-process "
+                      "threads (--duration: horizon, default 1 s)"}
     for name in DELEGATES:
         _add_delegate(sub, name, helps[name])
     p.set_defaults(func=_no_bench)
