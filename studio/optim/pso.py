@@ -48,9 +48,7 @@ multidimensional complex space", IEEE Trans. Evol. Comput. 6(1), 2002.
 
 from __future__ import annotations
 
-import contextlib
 import math
-import sys
 import time
 from collections.abc import Callable
 from typing import final
@@ -58,6 +56,7 @@ from typing import final
 import numpy as np
 
 from studio.errors import StudioError
+from studio.progress import bar as progress_bar
 from studio.optim.base import (
     STATUS_CONVERGED,
     STATUS_FAILED,
@@ -136,13 +135,6 @@ def constriction_factor(c1: float, c2: float, kappa: float = 1.0) -> float:
     return float(2.0 * kappa / abs(2.0 - phi - math.sqrt(phi * phi - 4.0 * phi)))
 
 
-def _stderr_is_tty() -> bool:
-    try:
-        return bool(sys.stderr.isatty())
-    except (AttributeError, ValueError):
-        return False
-
-
 def _sobol_points(n: int, lower: np.ndarray, upper: np.ndarray,
                   rng: np.random.Generator) -> np.ndarray:
     from scipy.stats import qmc
@@ -201,7 +193,8 @@ class ParticleSwarm(Optimizer):
         Seed of the generator created in :meth:`minimize`; the same integer gives bit-identical
         results.
     progress : bool
-        Show a rich progress bar on stderr, only when stderr is a terminal.
+        Show a progress bar on stderr (:func:`studio.progress.bar`: only on a terminal, not
+        under ``$CI``).
     callback : callable or None
         ``callback(iteration, best_f)`` called after each iteration (``iteration`` from 1).
 
@@ -308,21 +301,6 @@ class ParticleSwarm(Optimizer):
              f"constriction must be 'clerc' or a number in (0, 1], got {chi!r}", "constriction")
         return float(chi)
 
-    def _progress_bar(self):
-        if not (self.progress and _stderr_is_tty()):
-            return contextlib.nullcontext(None)
-        from rich.console import Console
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-        return Progress(
-            TextColumn("{task.description}"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TimeElapsedColumn(),
-            console=Console(stderr=True),
-            transient=True,
-        )
-
     # -- algorithm ----------------------------------------------------------------------------
 
     def minimize(self, cost_batch: CostBatch, lower, upper, x0=None) -> OptimResult:
@@ -382,8 +360,7 @@ class ParticleSwarm(Optimizer):
         status, message = STATUS_MAX_ITER, f"reached max_iter = {self.max_iter} iterations"
         iteration = 0
 
-        with self._progress_bar() as bar:
-            task = bar.add_task("PSO", total=self.max_iter) if bar is not None else None
+        with progress_bar("PSO", self.max_iter, enabled=self.progress) as bar:
             while iteration < self.max_iter:
                 if self.max_evaluations is not None and evaluations + n > self.max_evaluations:
                     message = (f"evaluation budget max_evaluations = {self.max_evaluations} "
@@ -417,8 +394,7 @@ class ParticleSwarm(Optimizer):
 
                 if self.callback is not None:
                     self.callback(iteration, gbest_f)
-                if bar is not None:
-                    bar.update(task, advance=1, description=f"PSO best {gbest_f:.4e}")
+                bar.advance(1, note=f"PSO best {gbest_f:.4e}")
 
                 if not math.isfinite(f_ref):
                     significant = math.isfinite(gbest_f)

@@ -26,6 +26,7 @@ from scipy import optimize
 from studio.controllers.registry import (FILTER_ORDER, FILTER_SHAPE, TABLE_HOSTS,
                                          build_controller, with_table_feedforward)
 from studio.errors import DesignError, SolverError
+from studio.progress import bar as progress_bar
 from studio.tune.objective import Scaling, TuningObjective, aggregate
 
 #: reported constraints (defaults; a tuning run states the values it used)
@@ -163,7 +164,15 @@ def _enforce_margins(problem, factory, scaling, z0, z, steps: int = 12):
 DIVERGED_RMS_M = 1e-3
 
 
-def _gradient(obj: TuningObjective, z0: np.ndarray, objective: str, max_iter: int, history):
+def _gradient(obj: TuningObjective, z0: np.ndarray, objective: str, max_iter: int, history,
+              progress: bool = False):
+    with progress_bar("tuning (gradient)", None, enabled=progress) as bar:
+        return _gradient_steps(obj, z0, objective, max_iter, history, bar)
+
+
+def _gradient_steps(obj: TuningObjective, z0: np.ndarray, objective: str, max_iter: int,
+                    history, bar):
+    """:func:`_gradient`'s optimisation; ``bar`` counts the evaluations."""
     zl, zu = obj.scaling.z_lower, obj.scaling.z_upper
     scale = 1e9  # optimise in nm: SLSQP's tolerances are absolute
     best = {"z": None, "f": np.inf}
@@ -179,6 +188,7 @@ def _gradient(obj: TuningObjective, z0: np.ndarray, objective: str, max_iter: in
         history.append((obj.evaluations, f))
         if f < best["f"]:
             best.update(z=np.array(z, float), f=f)
+        bar.advance(1, note=f"tuning (gradient): {objective} RMS {1e9 * best['f']:.3f} nm")
         return J * scale, dJ * scale
 
     cache = {}
@@ -368,7 +378,9 @@ def tune_factory(problem, factory, name: str, options: dict, *, objective: str =
             start_note = ""
             if optimizer == "gradient":
                 z0, start_note = _warm_start(obj, z0, objective, seed, history, progress)
-                z, converged, message = _gradient(obj, z0, objective, 40 if max_iter is None else max_iter, history)
+                z, converged, message = _gradient(obj, z0, objective,
+                                                  40 if max_iter is None else max_iter, history,
+                                                  progress)
                 message = start_note + message
             else:
                 z, converged, message = _pso(obj, z0, objective, 60 if max_iter is None else max_iter, seed, history,
@@ -381,7 +393,9 @@ def tune_factory(problem, factory, name: str, options: dict, *, objective: str =
         if note:
             message = f"{message}; {note}"
         controller = factory(scaling.to_params(z))
-    ev = evaluate(problem, controller, scenarios, executor, table_V=table_V)
+    with progress_bar(f"evaluating {name} over {len(scenarios)} scenarios", None,
+                      enabled=progress):
+        ev = evaluate(problem, controller, scenarios, executor, table_V=table_V)
     margins = _margins(problem, controller)
     cons = {"max_saturation_fraction": MAX_SATURATION_FRACTION,
             "saturation_ok": ev["saturation_fraction"] <= MAX_SATURATION_FRACTION}

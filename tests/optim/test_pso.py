@@ -310,9 +310,9 @@ def test_callback_sees_every_iteration(capsys):
 
 
 def test_progress_bar_on_a_terminal(monkeypatch):
-    import studio.optim.pso as pso
+    import studio.progress as progress
 
-    monkeypatch.setattr(pso, "_stderr_is_tty", lambda: True)
+    monkeypatch.setattr(progress, "wanted", lambda requested=True, stream=None: requested)
     a = ParticleSwarm(seed=0, max_iter=10, progress=True).minimize(sphere, LO2, HI2)
     b = ParticleSwarm(seed=0, max_iter=10).minimize(sphere, LO2, HI2)
     assert np.array_equal(a.history, b.history)
