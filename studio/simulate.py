@@ -156,7 +156,8 @@ class SimResult:
     y_m : measured position (after noise, ADC and range), m.
     u_V : voltage applied at the actuator, V.
     u_cmd_V : voltage commanded by the controller, V.
-    states : (n_scenarios, n_states, n) plant states.
+    states : (n_scenarios, n_states, n) plant states (None: not kept, ``simulate(...,
+        states=False)``).
     scenarios : list of dict, the plant-parameter overrides per scenario.
     """
 
@@ -166,7 +167,7 @@ class SimResult:
     y_m: np.ndarray
     u_V: np.ndarray
     u_cmd_V: np.ndarray
-    states: np.ndarray
+    states: np.ndarray | None
     scenarios: list = field(default_factory=list)
     controller: str = ""
     #: the run's own accuracy check (see the module docstring); empty when not checked
@@ -206,7 +207,8 @@ class SimResult:
 
     def scenario(self, i: int) -> "SimResult":
         return SimResult(self.t_s, self.r_m, self.x_m[i:i + 1], self.y_m[i:i + 1], self.u_V[i:i + 1],
-                         self.u_cmd_V[i:i + 1], self.states[i:i + 1], [self.scenarios[i]],
+                         self.u_cmd_V[i:i + 1],
+                         None if self.states is None else self.states[i:i + 1], [self.scenarios[i]],
                          self.controller, self.accuracy)
 
     def to_dict(self) -> dict:
@@ -479,7 +481,8 @@ def _check_substeps(plant, Ts_s: float, substeps: int, integrator: str) -> None:
 def simulate(problem, controller: Controller | None = None, *, scenarios: list[dict] | None = None,
              io: IOChain | None = None, quantize: str = "exact", seed: int | None = None,
              r_ctrl: np.ndarray | None = None, t_s: np.ndarray | None = None,
-             plant=None, converge: bool = True, table_V: np.ndarray | None = None) -> SimResult:
+             plant=None, converge: bool = True, table_V: np.ndarray | None = None,
+             states: bool = True) -> SimResult:
     """Simulate ``controller`` on ``problem`` (closed loop; open loop if the controller ignores y).
 
     Parameters
@@ -503,6 +506,9 @@ def simulate(problem, controller: Controller | None = None, *, scenarios: list[d
     plant : Plant, optional
         The plant the loop runs on.  Default: ``problem.truth_plant()`` (the design model
         unless the problem has a ``[truth]``).
+    states : bool
+        Keep the plant states of every sample (:attr:`SimResult.states`); False saves their
+        memory (a thousand scenarios of the thesis' 10 s hold 2.4 GB of states).
     converge : bool
         Check the run against its converged reference and refine the sub-steps until it agrees
         (see the module docstring); False: one run with the default sub-steps, unchecked (what
@@ -540,10 +546,10 @@ def simulate(problem, controller: Controller | None = None, *, scenarios: list[d
     while True:
         loop = ClosedLoop(plant, controller, io, problem.Ts_s, substeps=substeps,
                           quantize=quantize, integrator=integrator, jit=len(t) > 2000)
-        w, out = loop.run(rc, noise, dither, pp, controller.param_vector())
+        w, out = loop.run(rc, noise, dither, pp, controller.param_vector(), states=states)
         nz = plant.n_state
         res = SimResult(t_s=t, r_m=r, x_m=out[:, 0], y_m=out[:, 1], u_V=out[:, 2],
-                        u_cmd_V=out[:, 3], states=w[:, :nz], scenarios=scen,
+                        u_cmd_V=out[:, 3], states=w[:, :nz] if states else None, scenarios=scen,
                         controller=controller.name)
         if not converge:
             return res

@@ -32,10 +32,10 @@ def _metrics_chunk(problem, controller_spec, scenarios: list[dict], table_V=None
     else:
         controller = controller_spec
     if table_V is None:
-        res = simulate(problem, controller, scenarios=scenarios, quantize="exact")
+        res = simulate(problem, controller, scenarios=scenarios, quantize="exact", states=False)
     else:
         res = simulate(problem, controller, scenarios=scenarios, quantize="exact",
-                       table_V=table_V)
+                       table_V=table_V, states=False)
     e = res.r_m[None, :] - res.x_m
     io = IOChain.from_problem(problem)
     u = res.u_V
