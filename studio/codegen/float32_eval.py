@@ -101,6 +101,50 @@ _BINARY = {
 }
 
 
+#: operations written out as Python expressions on float32 scalars in the compiled program (the
+#: same expression as the table's lambda, so the same result); the others call the table's entry
+_INLINE = {
+    ca.OP_NEG: "-{0}", ca.OP_SQ: "{0} * {0}", ca.OP_TWICE: "{0} + {0}", ca.OP_INV: "ONE / {0}",
+    ca.OP_FABS: "({0} if {0} > 0 else -{0})", ca.OP_NOT: "F({0} == 0)", ca.OP_ASSIGN: "{0}",
+    ca.OP_ADD: "{0} + {1}", ca.OP_SUB: "{0} - {1}", ca.OP_MUL: "{0} * {1}", ca.OP_DIV: "{0} / {1}",
+    ca.OP_FMIN: "({0} if {0} < {1} else {1})", ca.OP_FMAX: "({0} if {0} > {1} else {1})",
+    ca.OP_LT: "F({0} < {1})", ca.OP_LE: "F({0} <= {1})", ca.OP_EQ: "F({0} == {1})",
+    ca.OP_NE: "F({0} != {1})", ca.OP_AND: "F({0} != 0 and {1} != 0)",
+    ca.OP_OR: "F({0} != 0 or {1} != 0)", ca.OP_IF_ELSE_ZERO: "({1} if {0} != 0 else ZERO)",
+}
+
+
+def _compile_program(prog, name: str):
+    """The program as one Python function ``run(ins, outs)`` of straight-line statements.
+
+    Interpreting the instruction list costs a dispatch per operation, several times the float32
+    operation itself; the straight-line function performs the same operations on the same
+    float32 scalars in the same order (so the same results) without it.
+    """
+    env = {"F": _F, "ZERO": _ZERO, "ONE": _ONE}
+    lines = ["def run(ins, outs):"]
+    for k, (op, f, o, a) in enumerate(prog):
+        if op == ca.OP_CONST:
+            env[f"c{k}"] = a
+            lines.append(f"    w{o} = c{k}")
+        elif op == ca.OP_INPUT:
+            lines.append(f"    w{o[0]} = ins[{f[0]}][{f[1]}]")
+        elif op == ca.OP_OUTPUT:
+            lines.append(f"    outs[{o[0]}][{o[1]}] = w{f[0]}")
+        else:
+            args = [f"w{i}" for i in ((a,) if op in _UNARY else a)]
+            if op in _INLINE:
+                lines.append(f"    w{o} = " + _INLINE[op].format(*args))
+            else:  # a library function: its result converted as the interpreter does
+                env[f"f{k}"] = f
+                lines.append(f"    v = f{k}({', '.join(args)})")
+                lines.append(f"    w{o} = v if type(v) is F else F(v)")
+    lines.append("    return outs")
+    code = compile("\n".join(lines) + "\n", f"<float32 program of {name}>", "exec")
+    exec(code, env)  # noqa: S102 - the program's own generated statements, no user input
+    return env["run"]
+
+
 def _op_names() -> dict[int, str]:
     return {getattr(ca, n): n for n in dir(ca) if n.startswith("OP_")}
 
@@ -157,6 +201,7 @@ class Float32Evaluator:
                 )
         self._prog = prog
         self._sz_w = fun.sz_w()
+        self._run = _compile_program(prog, fun.name())
 
     def __call__(self, *args) -> list[np.ndarray]:
         """Evaluate the function.
@@ -185,25 +230,9 @@ class Float32Evaluator:
                 )
             ins.append(v)
         outs = [np.zeros(n, dtype=np.float32) for n in self._nnz_out]
-        w = [_ZERO] * max(self._sz_w, 1)
-        unary, binary = _UNARY, _BINARY
         # Overflow, NaN and division by zero follow IEEE silently, as they do in the C build.
         with np.errstate(all="ignore"):
-            for op, f, o, a in self._prog:
-                if op == ca.OP_CONST:
-                    w[o] = a
-                elif op == ca.OP_INPUT:
-                    w[o[0]] = ins[f[0]][f[1]]
-                elif op == ca.OP_OUTPUT:
-                    outs[o[0]][o[1]] = w[f[0]]
-                elif op in unary:
-                    v = f(w[a])
-                    # Converting a value that already is a float32 scalar is an identity that
-                    # costs more than the operation itself; skip it.
-                    w[o] = v if type(v) is _F else _F(v)
-                else:
-                    v = f(w[a[0]], w[a[1]])
-                    w[o] = v if type(v) is _F else _F(v)
+            self._run(ins, outs)
         return outs
 
 

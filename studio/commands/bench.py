@@ -1,8 +1,8 @@
 """``studio bench``: benchmarks against peer tools, each writing one JSON result.
 
 The benchmarks live in :mod:`studio.bench`; ``sim`` has its own options here, ``identify``,
-``boucwen``, ``tune``, ``codegen``, ``scan``, ``device`` and ``sweep`` are dispatched to the
-modules that implement them (:data:`DELEGATES`), imported only when run.
+``boucwen``, ``tune``, ``codegen``, ``scan``, ``device``, ``sweep`` and ``run`` are dispatched
+to the modules that implement them (:data:`DELEGATES`), imported only when run.
 """
 
 from __future__ import annotations
@@ -66,7 +66,7 @@ def add_parser(subparsers):
     p = subparsers.add_parser("bench", help="benchmarks against peer tools (JSON results)",
                               description="Benchmarks: sim (the studio's simulation against "
                                           "python-control), identify, boucwen, tune, codegen, "
-                                          "scan, device, sweep.")
+                                          "scan, device, sweep, run.")
     sub = p.add_subparsers(dest="bench", metavar="BENCH")
     s = sub.add_parser("sim", help="closed-loop benchmark simulation vs python-control",
                        description="The thesis benchmark simulated by the studio (one "
@@ -103,7 +103,9 @@ def add_parser(subparsers):
              "device": "ILC on the GCS device simulator through PIPython against the "
                        "simulated trials (--max-iter: trials)",
              "sweep": "1000-scenario Monte-Carlo sweep: local Dask cluster against in-process "
-                      "threads (--duration: horizon, default 1 s)"}
+                      "threads (--duration: horizon, default 1 s)",
+             "run": "studio tune imc and studio run, cold and warm, each a fresh process "
+                    "(the same result hashes)"}
     for name in DELEGATES:
         _add_delegate(sub, name, helps[name])
     p.set_defaults(func=_no_bench)

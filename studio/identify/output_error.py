@@ -58,7 +58,7 @@ from studio.errors import DataError
 from studio.identify.parameters import default_substeps, make_plant, resolve_fit, with_params
 from studio.identify.result import IdentResult
 from studio.models.plant import Plant
-from studio.numerics.c_loop import C_LOOP_SEGMENT_WORK, CLoop
+from studio.numerics.c_loop import C_LOOP_SEGMENT_WORK, CLoop, sum_of_squares
 from studio.numerics.compile import CompileError, compile_function
 from studio.numerics.horizon import map_scenarios, run_segmented, segment_steps
 from studio.numerics.sensitivity import sensitivity_step
@@ -338,22 +338,35 @@ class OutputError:
             return cost
         # the same expression in three parts (the parameters, the record simulated by the C
         # loop with the points as columns on threads, the RMS), so the same numbers
-        Zs = ca.MX.sym("Z", self.nz, self.N)
-        to_full = ca.Function("ident_params", [pf], [pfull]).map(n_points)
-        to_rms = ca.Function("ident_rms", [Zs], [rms_of(Zs)]).map(n_points)
-        z0_cols = np.tile(np.asarray(z0, float), (1, n_points))
         N, work = self.N, self._plain_step().n_instructions() * n_points
+        z0_cols = np.tile(np.asarray(z0, float), (1, n_points))
+        fit_rows = np.asarray(self.fit_idx, int)
+        # the RMS of the position itself: the same subtractions, then the squares summed in
+        # order (sum_of_squares, as CasADi's sumsqr) and the same division and square root,
+        # without the interpreter's per-call cost (tens of ms for a long record)
+        direct = self._x_only and not self.estimate_initial_state
+        to_rms = None
+        if not direct:
+            Zs = ca.MX.sym("Z", self.nz, self.N)
+            to_rms = ca.Function("ident_rms", [Zs], [rms_of(Zs)]).map(n_points)
+        x0, k0, y_win = float(np.asarray(z0)[0, 0]), self.k0, self.y_win
 
         def cost(P):
             P = np.atleast_2d(np.asarray(P, dtype=float))
             if P.shape[0] != n_points:
                 raise ValueError(f"batch cost of {n_points} points, got {P.shape[0]}")
-            full = np.asarray(to_full(P.T))
+            full = np.tile(self.p_start[:, None], (1, n_points))
+            full[fit_rows, :] = P.T
             states = run_segmented(loop.make(n_points), N,
                                    segment_steps(N, work, work=C_LOOP_SEGMENT_WORK),
                                    [z0_cols, self._u0, self._u1, full], (1, 2), n_points)[0]
             self.evaluations += P.shape[0]
-            return np.asarray(to_rms(states)).ravel()
+            if to_rms is not None:
+                return np.asarray(to_rms(states)).ravel()
+            x = np.concatenate([np.full((n_points, 1), x0),
+                                states[0].reshape(n_points, N)], axis=1)[:, k0:]
+            e = x - y_win[None, :]
+            return np.sqrt(sum_of_squares(e) / e.shape[1])
 
         return cost
 

@@ -29,7 +29,7 @@ import numpy as np
 
 from studio.numerics.compile import build_library, threads
 
-__all__ = ["CLoop", "C_LOOP_FLAGS", "C_LOOP_SEGMENT_WORK", "loop_source"]
+__all__ = ["CLoop", "C_LOOP_FLAGS", "C_LOOP_SEGMENT_WORK", "loop_source", "sum_of_squares"]
 
 #: the loop's compiler flags: a single step is small, so ``-O2`` costs well under a second;
 #: without semantic interposition the compiler may inline the step into the loop of the shared
@@ -268,3 +268,41 @@ class CLoop:
         if bad:
             raise RuntimeError(f"{self.step.name()} loop failed (code {bad[0]})")
         return outs
+
+
+_SUMSQ_SOURCE = b"""
+/* sum of squares of each row, accumulated in order from 0 as CasADi's casadi_dot does */
+void studio_sumsq(long long rows, long long n, const double *e, double *out) {
+  long long i, k;
+  for (i = 0; i < rows; ++i) {
+    const double *x = e + i * n;
+    double r = 0;
+    for (k = 0; k < n; ++k) r += x[k] * x[k];
+    out[i] = r;
+  }
+}
+"""
+
+
+def sum_of_squares(e: np.ndarray) -> np.ndarray:
+    """Sum of squares of each row of ``e``, ``(rows, n)``, accumulated in order from the first
+    element, as CasADi's ``sumsqr`` (``casadi_dot``) does: the same number to the bit, which
+    numpy's pairwise summation is not.
+
+    Raises
+    ------
+    studio.numerics.compile.CompileError
+        No C compiler, or it failed.
+    """
+    lib = str(build_library("studio_sumsq", _SUMSQ_SOURCE, C_LOOP_FLAGS))
+    if lib not in _LOADED:
+        _LOADED[lib] = ctypes.CDLL(lib)
+    fn = _LOADED[lib].studio_sumsq
+    fn.argtypes = [ctypes.c_longlong, ctypes.c_longlong, ctypes.c_void_p, ctypes.c_void_p]
+    fn.restype = None
+    e = np.ascontiguousarray(e, dtype=float)
+    if e.ndim != 2:
+        raise ValueError("sum_of_squares needs a 2-D array")
+    out = np.empty(e.shape[0])
+    fn(e.shape[0], e.shape[1], e.ctypes.data, out.ctypes.data)
+    return out

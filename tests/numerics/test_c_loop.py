@@ -77,3 +77,21 @@ def test_source_has_no_fast_math_and_names_the_driver():
     src = loop_source(_step(), per_step=(1,)).decode()
     assert "int studio_loop(long long n, int all_states" in src
     assert "toy_step(arg, res, iw, w, 0)" in src
+
+
+def test_sum_of_squares_accumulates_in_order_as_casadi():
+    from studio.numerics.c_loop import sum_of_squares
+
+    rng = np.random.default_rng(3)
+    e = rng.standard_normal((4, 1001)) * np.logspace(-12, 3, 1001)  # order matters here
+    ref = []
+    for row in e:  # the sequential sum, written out
+        r = 0.0
+        for v in row:
+            r += v * v
+        ref.append(r)
+    got = sum_of_squares(e)
+    np.testing.assert_array_equal(got, ref)
+    x = ca.MX.sym("x", 1001)
+    f = ca.Function("f", [x], [ca.sumsqr(x)])
+    np.testing.assert_array_equal(got, [float(f(row)) for row in e])
