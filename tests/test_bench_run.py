@@ -38,3 +38,14 @@ def test_an_existing_result_is_kept_without_force(tmp_path):
     with pytest.raises(StudioError, match="--force"):
         bench_run.run_bench_run(out_path=out)
     assert out.read_text() == "{}"
+
+
+def test_bench_run_is_a_command_that_keeps_an_existing_result(tmp_path, capsys):
+    from studio.cli import main
+
+    out = tmp_path / "run.json"
+    out.write_text("theirs\n")
+    code = main(["bench", "run", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "--force" in err, err
+    assert out.read_text() == "theirs\n"

@@ -29,6 +29,7 @@ DELEGATES = {
     "scan": ("studio.bench.scan", "run_bench_scan"),
     "device": ("studio.bench.device", "run_bench_device"),
     "sweep": ("studio.bench.sweep", "run_bench_sweep"),
+    "run": ("studio.bench.run", "run_bench_run"),
 }
 
 DEFAULT_DIR = Path("results") / "bench"
