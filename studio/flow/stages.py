@@ -11,6 +11,7 @@ import dataclasses
 import math
 import shutil
 import tempfile
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -285,13 +286,21 @@ def stage_simulate(problem, name: str, tuned: dict, ctx: StageContext) -> dict:
     overrides = problem.scenarios()[index]
     period = problem.reference_period_s()
     runs = {}
-    for step, (label, i, scen, stem) in enumerate((("nominal", 0, {}, name),
-                                                   ("worst", index, overrides, f"{name}_worst"))):
-        ctx.report(step, 3, f"simulate {name}: {label} (scenario {i})")
-        sim = runs["nominal"] if label == "worst" and index == 0 else simulate(
-            problem, ctrl, scenarios=[scen], quantize="exact")
-        runs[label] = sim
-        write_series(ctx.files_dir / f"{stem}.parquet", sim, 0, problem, name, label, i, scen)
+    # a series is compressed on a second thread while the next run simulates (zstd releases
+    # the GIL): the same files, written before the stage ends
+    with ThreadPoolExecutor(max_workers=1) as writer:
+        pending = []
+        for step, (label, i, scen, stem) in enumerate((("nominal", 0, {}, name),
+                                                       ("worst", index, overrides,
+                                                        f"{name}_worst"))):
+            ctx.report(step, 3, f"simulate {name}: {label} (scenario {i})")
+            sim = runs["nominal"] if label == "worst" and index == 0 else simulate(
+                problem, ctrl, scenarios=[scen], quantize="exact")
+            runs[label] = sim
+            pending.append(writer.submit(write_series, ctx.files_dir / f"{stem}.parquet", sim, 0,
+                                         problem, name, label, i, scen))
+        for done in pending:
+            done.result()
     t = runs["nominal"].t_s
     if period is not None and period > t[-1] - t[0]:
         period = None

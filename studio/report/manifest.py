@@ -99,8 +99,33 @@ def numeric_hash(obj) -> str:
 
 def columns_hash(columns: dict) -> str:
     """:func:`numeric_hash` of named columns (name -> 1-D array), e.g. a time series; the file
-    format does not enter it."""
-    return numeric_hash({k: np.asarray(v, float).ravel() for k, v in columns.items()})
+    format does not enter it.
+
+    The same text as :func:`canonical_json` of ``{name: array}``, built column by column: the
+    general walk over half a million floats of a report's series took seconds, this a fraction
+    (``format(v, ".12g")`` already writes ``nan``, ``inf`` and ``-inf`` as the canonical form
+    does; only zeros, ``-0`` among them, are rewritten as ``0``).
+    """
+    parts = []
+    for key in sorted(str(k) for k in columns):
+        if _dropped(key):
+            continue
+        a = np.asarray(columns[key] if key in columns else columns[_original_key(columns, key)],
+                       float).ravel()
+        text = list(map(_TWELVE.format, a.tolist()))
+        for i in np.flatnonzero(a == 0.0):
+            text[int(i)] = "0"
+        body = '"' + '","'.join(text) + '"' if text else ""
+        parts.append(json.dumps(key, ensure_ascii=True) + ":[" + body + "]")
+    return hashlib.sha256(("{" + ",".join(parts) + "}").encode("utf-8")).hexdigest()
+
+
+_TWELVE = f"{{:.{SIGNIFICANT_DIGITS}g}}"
+
+
+def _original_key(columns: dict, key: str):
+    """The key of ``columns`` whose string form is ``key``."""
+    return next(k for k in columns if str(k) == key)
 
 
 def file_sha256(path) -> str:
