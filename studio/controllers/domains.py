@@ -43,6 +43,58 @@ def shown_key(name) -> str:
     return name if plain else short_repr(name)
 
 
+#: hex digits of a sha256 shown in a message
+HASH_SHOWN = 16
+
+
+def short_hash(value: str) -> str:
+    """The first hex digits of a sha256 (a value that is no hex string: its short repr)."""
+    if not value:
+        return "none"
+    if not all(c in "0123456789abcdef" for c in value):
+        return short_repr(value)
+    return value[:HASH_SHOWN] + ("..." if len(value) > HASH_SHOWN else "")
+
+
+def check_made_for(doc: dict, problem, where: str, *, made: str, missing_hint: str,
+                   redo_name: str, redo_sha: str, any_hint: str) -> None:
+    """Refuse a file (parameters, wave table) made for another problem, in one line.
+
+    Parameters
+    ----------
+    doc : dict
+        The file's document, with ``problem`` and ``problem_sha256``.
+    problem : studio.problem.Problem
+        The problem it is used with (compared by name, and by hash when it was read from a file).
+    where : str
+        The file, for the message.
+    made : str
+        What the file's problem is to it ("tuned for", "made for").
+    missing_hint, redo_name, redo_sha, any_hint : str
+        What to do: when the file names no problem, another problem, a changed problem file;
+        and how to use it anyway.
+
+    Raises
+    ------
+    studio.errors.StudioError
+    """
+    from studio.errors import StudioError
+
+    for key in ("problem", "problem_sha256"):
+        if not doc.get(key):
+            raise StudioError(f"the file does not say which problem it was {made}; "
+                              f"{missing_hint}, or {any_hint}", where=f"{where}: {key}")
+    name, sha = doc["problem"], doc["problem_sha256"]
+    ours = f"problem {problem.name!r} (sha256 {short_hash(problem.sha256)}) of {problem.path}"
+    if name != problem.name:
+        raise StudioError(f"{made} problem {short_repr(name)} (sha256 {short_hash(sha)}), "
+                          f"not for {ours}; {redo_name}, or {any_hint}", where=f"{where}: problem")
+    if problem.sha256 and sha != problem.sha256:
+        raise StudioError(f"{made} problem {name!r} with sha256 {short_hash(sha)}, not for "
+                          f"{ours} (the problem file was changed since); {redo_sha}, or "
+                          f"{any_hint}", where=f"{where}: problem_sha256")
+
+
 @dataclass(frozen=True)
 class Domain:
     """Finite numbers, above ``lower`` (strictly unless ``inclusive``).

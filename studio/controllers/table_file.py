@@ -45,7 +45,8 @@ from pathlib import Path
 
 import numpy as np
 
-from studio.controllers.domains import DuplicateKey, no_duplicate_keys, short_repr, shown_key
+from studio.controllers.domains import (DuplicateKey, check_made_for, no_duplicate_keys,
+                                       short_repr, shown_key)
 from studio.errors import StudioError
 
 __all__ = ["FORMAT", "SOURCES", "load_table_file", "table_document", "table_text",
@@ -69,7 +70,6 @@ REWRITE_HINT = "write one with 'studio tune ilc ... --out DIR' (DIR/table.json)"
 ANY_PROBLEM_HINT = "pass --any-problem (or --force) to use it anyway"
 #: relative agreement of ``period_s`` with the problem's ``Ts_s``
 PERIOD_REL_TOL = 1e-9
-_HASH_SHOWN = 16
 
 
 def _table_array(table_V) -> np.ndarray:
@@ -361,26 +361,11 @@ def _check_period(doc: dict, problem, path: Path) -> None:
                           "for this problem's control period", where=f"{path}: period_s")
 
 
-def _short_hash(value: str) -> str:
-    if not value:
-        return "none"
-    return value[:_HASH_SHOWN] + ("..." if len(value) > _HASH_SHOWN else "")
-
-
 def _check_problem(doc: dict, problem, path: Path) -> None:
-    for key in PROBLEM_KEYS:
-        if not doc.get(key):
-            raise StudioError(f"the file does not say which problem the table was made for; "
-                              f"{REWRITE_HINT}, or {ANY_PROBLEM_HINT}", where=f"{path}: {key}")
-    name, sha = doc["problem"], doc["problem_sha256"]
-    ours = f"problem {problem.name!r} (sha256 {_short_hash(problem.sha256)})"
-    if name != problem.name:
-        raise StudioError(f"made for problem {_short(name)}, not for {ours}; make the table for "
-                          f"this problem, or {ANY_PROBLEM_HINT}", where=f"{path}: problem")
-    if problem.sha256 and sha != problem.sha256:
-        raise StudioError(f"made for problem {name!r} with sha256 {_short_hash(_short(sha))}, not "
-                          f"for {ours} (the problem file was changed since); make the table "
-                          f"again, or {ANY_PROBLEM_HINT}", where=f"{path}: problem_sha256")
+    """The file names ``problem`` and its hash (by name only for a problem read from no file)."""
+    check_made_for(doc, problem, str(path), made="made for", missing_hint=REWRITE_HINT,
+                   redo_name="make the table for this problem", redo_sha="make the table again",
+                   any_hint=ANY_PROBLEM_HINT)
 
 
 _short = short_repr

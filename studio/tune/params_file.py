@@ -31,8 +31,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from studio.controllers.domains import (DuplicateKey, no_duplicate_keys, short_repr,
-                                      shown_key)
+from studio.controllers.domains import (DuplicateKey, check_made_for, no_duplicate_keys,
+                                       short_repr, shown_key)
 from studio.errors import StudioError
 
 FORMAT = "piezo-studio/controller-params/1"
@@ -48,7 +48,6 @@ ANY_PROBLEM_HINT = "pass --any-problem (or --force) to use it anyway"
 FEEDFORWARDS = ("inverse", "optimal")
 #: how to get a valid file, quoted in the refusals
 RETUNE_HINT = "write one with 'studio tune ... --out FILE'"
-_HASH_SHOWN = 16  # hex digits of a sha256 shown in a message
 
 
 def params_document(result, problem) -> dict:
@@ -254,28 +253,8 @@ def _check_params(doc: dict, values: dict, problem, path: Path) -> None:
 
 
 # -- the problem ------------------------------------------------------------------------------
-def _short_hash(value: str) -> str:
-    """The first hex digits of a sha256 (a value that is no hex string: its short repr)."""
-    if not value:
-        return "none"
-    if not all(c in "0123456789abcdef" for c in value):
-        return short_repr(value)
-    return value[:_HASH_SHOWN] + ("..." if len(value) > _HASH_SHOWN else "")
-
-
 def _check_problem(doc: dict, problem, path: Path) -> None:
     """The file names ``problem`` and its hash (by name only for a problem read from no file)."""
-    for key in PROBLEM_KEYS:
-        if not doc.get(key):
-            raise StudioError(f"the file does not say which problem it was tuned for; "
-                              f"{RETUNE_HINT}, or {ANY_PROBLEM_HINT}", where=f"{path}: {key}")
-    name, sha = doc["problem"], doc["problem_sha256"]
-    ours = f"problem {problem.name!r} (sha256 {_short_hash(problem.sha256)}) of {problem.path}"
-    if name != problem.name:
-        raise StudioError(f"tuned for problem {short_repr(name)} (sha256 {_short_hash(sha)}), "
-                          f"not for {ours}; tune it for this problem, or {ANY_PROBLEM_HINT}",
-                          where=f"{path}: problem")
-    if problem.sha256 and sha != problem.sha256:
-        raise StudioError(f"tuned for problem {name!r} with sha256 {_short_hash(sha)}, not for "
-                          f"{ours} (the problem file was changed since); re-tune it, or "
-                          f"{ANY_PROBLEM_HINT}", where=f"{path}: problem_sha256")
+    check_made_for(doc, problem, str(path), made="tuned for", missing_hint=RETUNE_HINT,
+                   redo_name="tune it for this problem", redo_sha="re-tune it",
+                   any_hint=ANY_PROBLEM_HINT)
