@@ -1,7 +1,7 @@
 """``studio bench``: benchmarks against peer tools, each writing one JSON result.
 
 The benchmarks live in :mod:`studio.bench`; ``sim`` has its own options here, ``identify``,
-``boucwen``, ``tune``, ``codegen``, ``scan``, ``device``, ``sweep`` and ``run`` are dispatched
+``boucwen``, ``tune``, ``codegen``, ``scan``, ``device``, ``sweep``, ``run`` and ``clip`` are dispatched
 to the modules that implement them (:data:`DELEGATES`), imported only when run.
 """
 
@@ -30,6 +30,7 @@ DELEGATES = {
     "device": ("studio.bench.device", "run_bench_device"),
     "sweep": ("studio.bench.sweep", "run_bench_sweep"),
     "run": ("studio.bench.run", "run_bench_run"),
+    "clip": ("studio.bench.clip", "run_bench_clip"),
 }
 
 DEFAULT_DIR = Path("results") / "bench"
@@ -67,7 +68,7 @@ def add_parser(subparsers):
     p = subparsers.add_parser("bench", help="benchmarks against peer tools (JSON results)",
                               description="Benchmarks: sim (the studio's simulation against "
                                           "python-control), identify, boucwen, tune, codegen, "
-                                          "scan, device, sweep, run.")
+                                          "scan, device, sweep, run, clip.")
     sub = p.add_subparsers(dest="bench", metavar="BENCH")
     s = sub.add_parser("sim", help="closed-loop benchmark simulation vs python-control",
                        description="The thesis benchmark simulated by the studio (one "
@@ -106,7 +107,11 @@ def add_parser(subparsers):
              "sweep": "1000-scenario Monte-Carlo sweep: local Dask cluster against in-process "
                       "threads (--duration: horizon, default 1 s)",
              "run": "studio tune imc and studio run, cold and warm, each a fresh process "
-                    "(the same result hashes)"}
+                    "(the same result hashes)",
+             "clip": "clip-limited triangle: the optimal feedforward against an independent "
+                     "optimum, and the loop on its table against each scenario's own optimum "
+                     "(--duration: horizon, default 0.6 s; --max-iter: IPOPT iterations per "
+                     "solve, default 300)"}
     for name in DELEGATES:
         _add_delegate(sub, name, helps[name])
     p.set_defaults(func=_no_bench)

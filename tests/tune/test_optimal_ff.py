@@ -5,11 +5,11 @@ voltage, and the actuator range on a reference the range cannot follow."""
 import copy
 import dataclasses
 
-import cvxpy as cp
 import numpy as np
 import pytest
 
 from studio.problem import parse_problem
+from studio.tune.lifted_qp import lifted_qp
 from studio.tune.optimal_ff import optimal_feedforward, start_voltage, voltage_bounds
 
 #: the thesis stage at 1 kHz on a 2 Hz triangle over 0-100 um (coming down at 400 um/s, the
@@ -42,29 +42,8 @@ def _problem(hysteresis=True, **reference):
 
 
 def _qp(problem, extra_V=None):
-    """The lifted QP on the exact ZOH model: min mean (G v + F w - r)^2 within the range, ``w``
-    a known voltage-equivalent input acting without delay (None: none)."""
-    Ad, Bd, Cd = problem.linear.zoh(problem.Ts_s)
-    t = problem.time_s()
-    r = problem.reference_m(t)
-    N, d = len(t), problem.sensor.delay_samples
-    n = N - d - 1
-    h = np.zeros(N)  # x_k for a unit voltage applied over period 0 only
-    xv = Bd.copy()
-    for k in range(1, N):
-        h[k] = Cd @ xv
-        xv = Ad @ xv
-    idx = np.subtract.outer(np.arange(N), np.arange(N))
-    F = np.where(idx >= 0, h[np.clip(idx, 0, None)], 0.0)  # x_k of a voltage applied at j
-    G = F[:, d:d + n]
-    offset = F @ extra_V if extra_V is not None else np.zeros(N)
-    lo, hi = voltage_bounds(problem)
-    v = cp.Variable(n)
-    scale = 1e6  # um, so that the solver's tolerances mean something
-    cost = cp.sum_squares(scale * (G @ v + offset - r)) / N
-    cp.Problem(cp.Minimize(cost), [v >= lo, v <= hi]).solve(solver=cp.CLARABEL)
-    e = G @ v.value + offset - r
-    return v.value, float(np.sqrt(np.mean(e ** 2)))
+    """The range-constrained QP on the exact ZOH model (:func:`studio.tune.lifted_qp.lifted_qp`)."""
+    return lifted_qp(problem, extra_V)
 
 
 @pytest.fixture(scope="module")
