@@ -230,6 +230,7 @@ def run_bench_clip(out_path="results/bench/clip.json", force: bool = False,
     loop = tune(prob, CONTROLLER, feedforward="optimal", table_V=nominal.u_cmd_V, seed=seed,
                 max_iter=tune_max_iter)
     tune_wall = time.perf_counter() - t0
+    table_rms = [float(v) for v in open_loop_rms(prob, nominal.u_cmd_V, scen)]
     loop_rms = [float(v) for v in loop.scenario_rms_m]
     own_rms = [o["rms_m"] for o in own]
     worst_loop, max_own = max(loop_rms), max(own_rms)
@@ -248,6 +249,7 @@ def run_bench_clip(out_path="results/bench/clip.json", force: bool = False,
         "solver": {"max_iter": iters, "hessian": hessian, "objective": "mean (one scenario)"},
         "t1": t1,
         "t2": {"own_optimum_rms_m": own_rms, "own_optima": own, "loop_rms_m": loop_rms,
+               "nominal_table_open_loop_rms_m": table_rms,
                "worst_loop_rms_m": worst_loop, "max_own_optimum_rms_m": max_own,
                "ratio_worst_loop_over_max_own_optimum": ratio,
                "loop": {"controller": CONTROLLER, "feedforward": "optimal (nominal table)",
@@ -286,7 +288,10 @@ def run_bench_clip(out_path="results/bench/clip.json", force: bool = False,
             "studio.tune.tuner.tune(feedforward='optimal') on the nominal optimal table and "
             "evaluated over every scenario with the problem's whole I/O chain (DAC and ADC "
             "quantisation, 1 nm sensor noise, delay), which the own optima do not carry; "
-            "ratio = max(loop_rms_m) / max(own_optimum_rms_m), target <= 1.10.",
+            "ratio = max(loop_rms_m) / max(own_optimum_rms_m), target <= 1.10. "
+            "nominal_table_open_loop_rms_m[s]: the nominal optimal voltage alone played open "
+            "loop in scenario s (as the own optima: no quantisation or noise), a diagnostic of "
+            "what the feedback adds or costs.",
             "Timings depend on the machine's load (environment.load_average, read at the end).",
         ],
         "environment": _environment(),
