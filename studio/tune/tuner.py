@@ -120,16 +120,25 @@ def evaluate(problem, controller, scenarios: list[dict] | None = None, executor=
     return ex.evaluate(problem, controller, scen, table_V=table_V)
 
 
-def _margins(problem, controller) -> dict:
-    """Gain and phase margins of the nominal linearised loop (empty when not applicable)."""
+def _margins(problem, controller, memo: dict | None = None) -> dict:
+    """Gain and phase margins of the nominal linearised loop (empty when not applicable);
+    ``memo`` keeps them per controller and parameter values (the tuned design's margins are
+    asked for by the margin check and again for the result)."""
     from studio.controllers.analysis import loop_analysis
 
+    key = (controller.name, tuple(sorted((k, repr(v)) for k, v in controller.params.items())),
+           repr(getattr(controller, "options", None)))
+    if memo is not None and key in memo:
+        return dict(memo[key])
     try:
         d = loop_analysis(controller).to_dict()
     except Exception as exc:  # noqa: BLE001 - a controller without a meaningful linearisation
-        return {"available": False, "reason": str(exc).splitlines()[0][:200]}
-    keep = {k: v for k, v in d.items() if not isinstance(v, (list, dict))}
-    keep["available"] = True
+        keep = {"available": False, "reason": str(exc).splitlines()[0][:200]}
+    else:
+        keep = {k: v for k, v in d.items() if not isinstance(v, (list, dict))}
+        keep["available"] = True
+    if memo is not None:
+        memo[key] = dict(keep)
     return keep
 
 
@@ -142,18 +151,18 @@ def margins_ok(m: dict) -> bool:
                 and (pm is None or pm >= MIN_PHASE_MARGIN_DEG))
 
 
-def _enforce_margins(problem, factory, scaling, z0, z, steps: int = 12):
+def _enforce_margins(problem, factory, scaling, z0, z, steps: int = 12, memo=None):
     """Keep the margin constraints: if the optimum violates them, back off along the segment from
     the (feasible) starting design towards the optimum, to the furthest feasible point found by
-    bisection.  Returns ``(z, note)``."""
-    if margins_ok(_margins(problem, factory(scaling.to_params(z)))):
+    bisection.  Returns ``(z, note)``; ``memo`` as in :func:`_margins`."""
+    if margins_ok(_margins(problem, factory(scaling.to_params(z)), memo)):
         return z, ""
-    if not margins_ok(_margins(problem, factory(scaling.to_params(z0)))):
+    if not margins_ok(_margins(problem, factory(scaling.to_params(z0)), memo)):
         return z, "margin constraints violated, also at the starting design"
     lo, hi = 0.0, 1.0
     for _ in range(steps):
         mid = 0.5 * (lo + hi)
-        if margins_ok(_margins(problem, factory(scaling.to_params(z0 + mid * (z - z0))))):
+        if margins_ok(_margins(problem, factory(scaling.to_params(z0 + mid * (z - z0))), memo)):
             lo = mid
         else:
             hi = mid
@@ -368,6 +377,7 @@ def tune_factory(problem, factory, name: str, options: dict, *, objective: str =
     seed = problem.seed if seed is None else seed
     evaluations = 0
     converged, message = True, "nothing to tune: the controller has no tunable parameters"
+    margin_memo: dict = {}
     if bounds:
         scaling = Scaling.from_bounds(bounds)
         obj = TuningObjective(problem, controller, scaling, scenarios,
@@ -389,14 +399,14 @@ def tune_factory(problem, factory, name: str, options: dict, *, objective: str =
             raise SolverError(f"tuning {name}: CasADi evaluation failed "
                               f"({str(exc).splitlines()[-1]})") from None
         evaluations = obj.evaluations
-        z, note = _enforce_margins(problem, factory, scaling, z0, z)
+        z, note = _enforce_margins(problem, factory, scaling, z0, z, memo=margin_memo)
         if note:
             message = f"{message}; {note}"
         controller = factory(scaling.to_params(z))
     with progress_bar(f"evaluating {name} over {len(scenarios)} scenarios", None,
                       enabled=progress):
         ev = evaluate(problem, controller, scenarios, executor, table_V=table_V)
-    margins = _margins(problem, controller)
+    margins = _margins(problem, controller, margin_memo)
     cons = {"max_saturation_fraction": MAX_SATURATION_FRACTION,
             "saturation_ok": ev["saturation_fraction"] <= MAX_SATURATION_FRACTION}
     if margins.get("available"):
