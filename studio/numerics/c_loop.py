@@ -22,6 +22,7 @@ states ``(nw, C)``; a per-step input ``(rows, C L)`` (``C`` blocks of ``L`` colu
 from __future__ import annotations
 
 import ctypes
+import os
 from concurrent.futures import ThreadPoolExecutor
 
 import casadi as ca
@@ -42,16 +43,17 @@ C_LOOP_FLAGS = ("-O2", "-ffp-contract=off", "-fno-semantic-interposition")
 C_LOOP_SEGMENT_WORK = 1_000_000_000
 
 _LOADED: dict[str, ctypes.CDLL] = {}
-_POOLS: dict[int, ThreadPoolExecutor] = {}
+_POOLS: dict[tuple, ThreadPoolExecutor] = {}
 
 
 def _pool(n_threads: int) -> ThreadPoolExecutor:
     """A thread pool of ``n_threads`` workers, kept for the process (a horizon is evaluated in
-    many segments; starting threads for each would cost more than small segments take)."""
-    if n_threads not in _POOLS:
-        _POOLS[n_threads] = ThreadPoolExecutor(max_workers=n_threads,
-                                               thread_name_prefix="studio-c-loop")
-    return _POOLS[n_threads]
+    many segments; starting threads for each would cost more than small segments take).  Keyed
+    by the process id too: a forked child inherits the pool object but not its threads."""
+    key = (os.getpid(), n_threads)
+    if key not in _POOLS:
+        _POOLS[key] = ThreadPoolExecutor(max_workers=n_threads, thread_name_prefix="studio-c-loop")
+    return _POOLS[key]
 
 
 def _dense(step: ca.Function) -> ca.Function:
@@ -90,7 +92,6 @@ def loop_source(step: ca.Function, per_step=(1, 2, 3), entry: str = "studio_loop
     -------
     bytes
     """
-    import os
     import tempfile
     from pathlib import Path
 

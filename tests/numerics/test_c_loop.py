@@ -95,3 +95,26 @@ def test_sum_of_squares_accumulates_in_order_as_casadi():
     x = ca.MX.sym("x", 1001)
     f = ca.Function("f", [x], [ca.sumsqr(x)])
     np.testing.assert_array_equal(got, [float(f(row)) for row in e])
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "fork"), reason="no fork on this platform")
+def test_a_forked_child_gets_its_own_threads():
+    """The pool's threads do not survive fork: a child must not wait on them forever."""
+    import os
+    import signal
+
+    step, n, C = _step(), 50, 4
+    args = _data(C, n, seed=5)
+    loop = CLoop(step, per_step=(1,), n_threads=2)
+    ref = loop(*args, n_steps=n, n_cols=C)  # the parent's pool now exists
+    pid = os.fork()
+    if pid == 0:  # the child: a hang ends by SIGALRM, a wrong number by exit code 1
+        signal.alarm(30)
+        try:
+            got = loop(*args, n_steps=n, n_cols=C)
+            ok = all(np.array_equal(a, b, equal_nan=True) for a, b in zip(got, ref))
+        except BaseException:
+            ok = False
+        os._exit(0 if ok else 1)
+    _, status = os.waitpid(pid, 0)
+    assert os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0, status
