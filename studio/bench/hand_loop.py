@@ -21,7 +21,7 @@ import numpy as np
 
 from studio.interrupts import raise_if_signalled
 from studio.numerics.c_loop import C_LOOP_FLAGS
-from studio.numerics.compile import CompileError, compiler
+from studio.numerics.compile import CompileError, compiler, generated_source
 
 __all__ = ["run_hand_loop"]
 
@@ -127,13 +127,9 @@ def run_hand_loop(step: ca.Function, args, n: int, repeats: int = 3) -> tuple[fl
                "SZ_ARG": step.sz_arg(), "SZ_RES": step.sz_res(), "SZ_IW": step.sz_iw(),
                "SZ_W": step.sz_w()}
     with tempfile.TemporaryDirectory(prefix="studio-hand-") as tmp:
-        gen = ca.CodeGenerator("loop_step.c", {"with_header": False})
-        gen.add(step)
-        gen.generate(tmp + os.sep)
-        src = Path(tmp) / "loop_step.c"
         head = "".join(f"#define {k} {v}\n" for k, v in defines.items())
         main = Path(tmp) / "main.c"
-        main.write_text(src.read_text() + head + _MAIN)
+        main.write_text(generated_source(step).decode() + head + _MAIN)
         exe = Path(tmp) / "hand_loop"
         proc = subprocess.run([cc, *C_LOOP_FLAGS, "-o", str(exe), str(main), "-lm"],
                               capture_output=True, text=True, env=dict(os.environ, TMPDIR=tmp))

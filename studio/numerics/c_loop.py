@@ -28,7 +28,7 @@ from concurrent.futures import ThreadPoolExecutor
 import casadi as ca
 import numpy as np
 
-from studio.numerics.compile import build_library, threads
+from studio.numerics.compile import build_library, generated_source, threads
 
 __all__ = ["CLoop", "C_LOOP_FLAGS", "C_LOOP_SEGMENT_WORK", "loop_source", "sum_of_squares"]
 
@@ -92,9 +92,6 @@ def loop_source(step: ca.Function, per_step=(1, 2, 3), entry: str = "studio_loop
     -------
     bytes
     """
-    import tempfile
-    from pathlib import Path
-
     step = _dense(step)
     for i in range(step.n_in()):
         if step.size2_in(i) != 1:
@@ -103,11 +100,7 @@ def loop_source(step: ca.Function, per_step=(1, 2, 3), entry: str = "studio_loop
         if step.size2_out(j) != 1:
             raise ValueError(f"{step.name()}: output {step.name_out(j)} must be a column vector")
     name = step.name()
-    with tempfile.TemporaryDirectory(prefix="studio-cg-") as tmp:
-        gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
-        gen.add(step)
-        gen.generate(tmp + os.sep)
-        src = (Path(tmp) / f"{name}.c").read_text()
+    src = generated_source(step).decode()
     nw = step.size1_in(0)
     rows = [step.size1_out(j) for j in range(step.n_out())]
     offs = [2 * nw + sum(rows[1:j]) for j in range(step.n_out())]

@@ -31,6 +31,7 @@ from studio.errors import StudioError
 from studio.interrupts import raise_if_signalled
 
 __all__ = ["cache_root", "compiler", "compile_function", "build_library", "library_key",
+           "generated_source",
            "threads", "CompileError", "DEFAULT_FLAGS"]
 
 #: ``-O1``: measured 3 s to compile the identification's sensitivity step against 10-17 s at
@@ -122,11 +123,7 @@ def compile_function(fn: ca.Function, jit="auto", flags=DEFAULT_FLAGS) -> ca.Fun
             raise CompileError("no C compiler found; install gcc or set CC")
         return fn
     name = fn.name()
-    with tempfile.TemporaryDirectory(prefix="studio-cc-") as tmp:
-        gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
-        gen.add(fn)
-        gen.generate(tmp + os.sep)
-        src = (Path(tmp) / f"{name}.c").read_bytes()
+    src = generated_source(fn)
     key = library_key(src, cc, flags)
     if key in _LOADED:
         return _LOADED[key]
@@ -136,6 +133,15 @@ def compile_function(fn: ca.Function, jit="auto", flags=DEFAULT_FLAGS) -> ca.Fun
     out = ca.external(name, str(lib))
     _LOADED[key] = out
     return out
+
+
+def generated_source(fn: ca.Function) -> bytes:
+    """CasADi's generated C of ``fn`` (no header; the function under its own name)."""
+    with tempfile.TemporaryDirectory(prefix="studio-cg-") as tmp:
+        gen = ca.CodeGenerator(f"{fn.name()}.c", {"with_header": False})
+        gen.add(fn)
+        gen.generate(tmp + os.sep)
+        return (Path(tmp) / f"{fn.name()}.c").read_bytes()
 
 
 def library_key(src: bytes, cc: str, flags) -> str:
