@@ -30,7 +30,7 @@ from contextlib import contextmanager
 
 __all__ = ["Interrupted", "STOP_SIGNALS", "exit_code", "signal_of_returncode",
            "raise_if_signalled", "signals_as_exceptions", "signals_deferred", "deferring_signals",
-           "stops_noted"]
+           "stops_noted", "raise_if_stop_pending"]
 
 #: signals that ask the studio to stop (SIGHUP where the platform has it)
 STOP_SIGNALS = tuple(s for s in (signal.SIGINT, signal.SIGTERM, getattr(signal, "SIGHUP", None))
@@ -122,14 +122,38 @@ def signals_as_exceptions():
         return
 
     def handler(signum, frame):
+        _PENDING.append(signum)
         raise Interrupted(signum)
 
+    _PENDING.clear()
     old = {sig: signal.signal(sig, handler) for sig in STOP_SIGNALS if sig != signal.SIGINT}
     try:
         yield
     finally:
         for sig, h in old.items():
             signal.signal(sig, h)
+        _PENDING.clear()
+
+
+#: stop signals received inside :func:`signals_as_exceptions` (see :func:`raise_if_stop_pending`)
+_PENDING: list[int] = []
+
+
+def raise_if_stop_pending() -> None:
+    """Raise the stop that a library swallowed.
+
+    The handler's exception can be lost: raised while CasADi converts arguments it comes out as
+    CasADi's own error, which a fallback (``except Exception``) may take for a failed
+    computation.  The flow calls this after every stage, before its result is cached, so a
+    SIGTERM is never lost and never leaves a result computed half-way in the cache.
+
+    Raises
+    ------
+    Interrupted
+        If a SIGTERM or SIGHUP was received inside :func:`signals_as_exceptions`.
+    """
+    if _PENDING:
+        raise Interrupted(_PENDING[0])
 
 
 def _deliver(signum: int, handler) -> None:

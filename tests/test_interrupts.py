@@ -313,3 +313,34 @@ def test_a_stop_swallowed_inside_a_call_comes_out_as_the_stop():
                 pass  # what the bindings do ...
             raise NotImplementedError("Wrong number or type of arguments")  # ... and say
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_a_sigterm_a_library_swallowed_still_stops_the_flow_and_caches_nothing(tmp_path):
+    """A stop raised where a fallback catches it (CasADi turns it into its own error) is raised
+    again after the stage, and the stage's half-made result is not cached."""
+    from studio.flow.cache import StageCache
+    from studio.flow.display import Display
+    from studio.flow.runner import Runner
+    from studio.interrupts import signals_as_exceptions
+
+    cache = StageCache(tmp_path / "cache")
+
+    def swallowing_stage(ctx):
+        try:
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(1.0)  # the handler runs here and raises Interrupted
+        except BaseException:  # noqa: BLE001 - the library's fallback under test
+            pass
+        return {"value": 1.0}
+
+    with pytest.raises(Interrupted) as info:
+        with signals_as_exceptions():
+            Runner(cache, Display(False, 1), tmp_path).run("stage", {"k": 1}, swallowing_stage)
+    assert info.value.signum == signal.SIGTERM
+    from studio.flow.cache import stage_key
+
+    assert cache.get("stage", stage_key("stage", {"k": 1})) is None
+    # outside the block nothing is pending any more
+    from studio.interrupts import raise_if_stop_pending
+
+    raise_if_stop_pending()

@@ -12,6 +12,7 @@ from studio.flow.display import Display
 from studio.flow.options import FlowOptions
 from studio.flow.report import TuneView, write_report
 from studio.flow.runner import Runner, isatty, say_unfinished, signals_as_exceptions
+from studio.interrupts import raise_if_stop_pending
 from studio.flow import stages
 from studio.flow.stages import (DSP_CONTROLLER, best_controller, derived_quantities,
                                 problem_inputs, record_path)
@@ -145,6 +146,7 @@ def run_flow(problem, out_dir=None, options: FlowOptions | None = None, *, force
             t_report = time.perf_counter()
             manifest = write_report(problem, options, results, runner, staged.path, cache,
                                      t_start, t_report)
+            raise_if_stop_pending()  # a stop a library swallowed: nothing is published
             staged.publish()
             display.finish("report", False, time.perf_counter() - t_report)
     except BaseException as exc:

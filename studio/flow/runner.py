@@ -13,7 +13,7 @@ from pathlib import Path
 
 from studio.flow.display import Display
 # the command line's policy, re-exported for the flow (see studio.interrupts)
-from studio.interrupts import Interrupted, signals_as_exceptions
+from studio.interrupts import Interrupted, raise_if_stop_pending, signals_as_exceptions
 from studio.outputs import json_safe
 
 __all__ = ["Interrupted", "StageContext", "Runner", "signals_as_exceptions", "say_unfinished"]
@@ -68,6 +68,7 @@ class Runner:
                     os.chmod(tmp, 0o777 & ~mask)
                 files = tmp
                 result = json_safe(fn(StageContext(tmp, self.display.update)), nonfinite="keep")
+                raise_if_stop_pending()  # a stop a library swallowed: not a result to cache
                 # The same JSON round trip as a cache hit: a fresh run and a cached one hand
                 # identical values to the later stages.
                 result = json.loads(json.dumps(result))
