@@ -15,7 +15,7 @@ from studio.numerics.c_loop import C_LOOP_SEGMENT_WORK, CLoop
 from studio.numerics.compile import CompileError
 from studio.numerics.horizon import horizon, map_scenarios, run_segmented, segment_steps
 
-__all__ = ["replay", "accuracy_check"]
+__all__ = ["replay", "accuracy_check", "clearly_inaccurate"]
 
 
 def replay(plant, Ts_s: float, u_V: np.ndarray, p_plant: np.ndarray, substeps: int,
@@ -77,6 +77,37 @@ def replay(plant, Ts_s: float, u_V: np.ndarray, p_plant: np.ndarray, substeps: i
                          [np.zeros((nz + 1, S)), u.reshape(1, S * n), pp], per_step=(1,),
                          n_cols=S)
     return np.asarray(x).reshape(S, n)
+
+
+#: :func:`clearly_inaccurate` replays at a quarter of the reference's RK4 sub-steps (``h
+#: |lambda_fast| <= 0.2``): measured on the thesis, fast-scan and P-841 loops, such a replay is
+#: at most 3.3e-13 m RMS off the reference at eight times the sub-steps, a third of
+#: :data:`COARSE_MIN_TOLERANCE_M`
+COARSE_FRACTION = 4
+#: smallest tolerance (m RMS) for which a coarse replay may decide that a run is not converged
+COARSE_MIN_TOLERANCE_M = 1e-12
+
+
+def clearly_inaccurate(plant, Ts_s: float, result: "SimResult", p_plant: np.ndarray,
+                       tolerance_m: float) -> bool:
+    """Whether a run is off its converged reference by more than ``tolerance_m`` already by a
+    coarse replay (``True`` only when it deviates from it by twice the tolerance).
+
+    A run that is refined anyway needs no converged reference to be rejected: its deviation
+    from a replay a quarter as fine (:data:`COARSE_FRACTION`), which is within a third of
+    :data:`COARSE_MIN_TOLERANCE_M` of the converged one, exceeds the tolerance whenever it
+    exceeds twice it.  ``False`` means "check it properly" (:func:`accuracy_check`): always for
+    tolerances below that floor and for kinked hysteresis (whose reference is another
+    integrator).
+    """
+    if tolerance_m < COARSE_MIN_TOLERANCE_M or (plant.hysteresis is not None
+                                                and plant.hysteresis.kinked):
+        return False
+    n = max(1, plant.reference_substeps(Ts_s) // COARSE_FRACTION)
+    d = result.x_m - replay(plant, Ts_s, result.u_V, p_plant, n, "rk4")
+    with np.errstate(over="ignore", invalid="ignore"):
+        rms = np.sqrt(np.mean(d ** 2, axis=1))
+    return bool(np.max(rms) > 2.0 * tolerance_m)  # NaN (a diverged run): checked properly
 
 
 def accuracy_check(plant, Ts_s: float, result: "SimResult", p_plant: np.ndarray,

@@ -19,6 +19,9 @@ repeated, up to ``[simulation] max_substeps``; a fixed ``[simulation] substeps``
 not refined.  Replaying the applied voltage is the right reference for a closed loop: a loop
 simulated twice with different integrators follows different noise-driven paths (the ADC rounds
 differently), whereas the plant's response to a given voltage is a deterministic quantity.
+A run that misses the tolerance twice over already against a replay a quarter as fine
+(:func:`studio.replay.clearly_inaccurate`) is refined without the full replay: the same
+decision at a quarter of its cost.
 
 The whole loop is one named CasADi function ``loop_step``; a run is that step accumulated over
 the horizon, as one compiled C loop per scenario on parallel threads
@@ -46,7 +49,7 @@ from studio.numerics.compile import CompileError, compile_function
 from studio.numerics.c_loop import C_LOOP_SEGMENT_WORK, CLoop
 from studio.numerics.horizon import (chunk_steps, chunked_horizon, horizon, map_scenarios,
                                      run_segmented, segment_steps, unrolled)
-from studio.replay import accuracy_check, replay  # noqa: F401  (replay: part of this API)
+from studio.replay import accuracy_check, clearly_inaccurate, replay  # noqa: F401  (replay: API)
 
 
 @dataclass(frozen=True)
@@ -553,10 +556,14 @@ def simulate(problem, controller: Controller | None = None, *, scenarios: list[d
                         controller=controller.name)
         if not converge:
             return res
+        can_refine = refine and 2 * substeps <= sim.max_substeps
+        if can_refine and clearly_inaccurate(plant, problem.Ts_s, res, pp, sim.tolerance_m):
+            substeps *= 2  # the same decision as the full check below, at a quarter of its cost
+            continue
         acc = accuracy_check(plant, problem.Ts_s, res, pp, substeps)
         acc["tolerance_m"] = sim.tolerance_m
         acc["converged"] = bool(acc["rms_dx_m"] <= sim.tolerance_m)
-        if acc["converged"] or not refine or 2 * substeps > sim.max_substeps:
+        if acc["converged"] or not can_refine:
             res.accuracy = acc
             return res
         substeps *= 2

@@ -306,6 +306,49 @@ def test_refinement_doubles_the_substeps_until_the_tolerance_is_met(thesis, monk
     assert off.accuracy == {}
 
 
+def test_coarse_rejection_makes_the_decisions_of_the_full_check(thesis, monkeypatch):
+    """The quarter-fine replay that may reject a run early (studio.replay.clearly_inaccurate)
+    is within a third of its smallest tolerance of the converged reference, says "inaccurate"
+    only for a run the full check rejects, and leaves the refined result bit for bit what the
+    full check alone gives."""
+    import studio.replay as replay_mod
+    import studio.simulate as sim_mod
+    from studio.controllers.registry import build_controller
+
+    problem = short(thesis, 1.0)  # one sub-step: ~7e-12 m RMS off, refined at tolerances below
+    ctrl = build_controller(problem, "imc", {"lambda_s": 0.5 * problem.Ts_s}, filter_order=2)
+    scen = problem.scenarios()[:3]
+    plant = problem.truth_plant()
+    pp = np.stack([plant.param_vector(s) for s in scen], axis=1)
+    run = simulate(problem, ctrl, scenarios=scen, converge=False)
+    n_ref = plant.reference_substeps(problem.Ts_s)
+    fine = replay_mod.replay(plant, problem.Ts_s, run.u_V, pp, n_ref)
+    coarse = replay_mod.replay(plant, problem.Ts_s, run.u_V, pp,
+                               n_ref // replay_mod.COARSE_FRACTION)
+    off = np.sqrt(np.mean((coarse - fine) ** 2, axis=1)).max()
+    assert off < replay_mod.COARSE_MIN_TOLERANCE_M / 3
+    full = replay_mod.accuracy_check(plant, problem.Ts_s, run, pp, 1)["rms_dx_m"]
+    assert 0.3 * full >= replay_mod.COARSE_MIN_TOLERANCE_M  # the case this checks
+    for tol in (0.3 * full, 0.45 * full, 0.55 * full, 2.0 * full):
+        early = replay_mod.clearly_inaccurate(plant, problem.Ts_s, run, pp, tol)
+        assert early == (full > 2 * tol) or abs(full - 2 * tol) < 0.05 * full
+        assert not early or full > tol  # never rejects what the full check accepts
+    assert not replay_mod.clearly_inaccurate(plant, problem.Ts_s, run, pp, 1e-13)  # too fine
+
+    tight = dataclasses.replace(problem, simulation=dataclasses.replace(
+        problem.simulation, tolerance_m=0.3 * full))
+    calls = []
+    real = sim_mod.clearly_inaccurate
+    monkeypatch.setattr(sim_mod, "clearly_inaccurate",
+                        lambda *a: calls.append(real(*a)) or calls[-1])
+    fast = simulate(tight, ctrl, scenarios=scen)
+    assert True in calls  # the shortcut was taken
+    monkeypatch.setattr(sim_mod, "clearly_inaccurate", lambda *a: False)
+    slow = simulate(tight, ctrl, scenarios=scen)
+    assert fast.accuracy == slow.accuracy and fast.accuracy["substeps"] > 1
+    assert np.array_equal(fast.x_m, slow.x_m) and np.array_equal(fast.u_V, slow.u_V)
+
+
 def test_a_diverged_run_is_refused_naming_the_scenario_and_the_time():
     from studio.errors import SolverError
 

@@ -59,6 +59,13 @@ def controller_ss(controller: Controller, state=None, r: float = 0.0, y: float =
     """
     import control
 
+    A, B, C, D = _controller_matrices(controller, state, r, y, p)
+    return control.ss(A, B, C, D, controller.context.Ts_s, inputs=["r", "y"], outputs=["u"])
+
+
+def _controller_matrices(controller: Controller, state=None, r: float = 0.0, y: float = 0.0,
+                         p=None) -> tuple:
+    """``(A, B, C, D)`` of :func:`controller_ss` as numpy arrays (B and D: columns r, y)."""
     f = controller.function()
     nx = controller.n_state
     st = ca.SX.sym("state", nx)
@@ -77,7 +84,7 @@ def controller_ss(controller: Controller, state=None, r: float = 0.0, y: float =
     p0 = controller.param_vector() if p is None else np.asarray(p, float)
     A, B, C, D = (np.array(m, float).reshape(sh) for m, sh in zip(
         jac(x0, r, y, p0), [(nx, nx), (nx, 2), (1, nx), (1, 2)]))
-    return control.ss(A, B, C, D, controller.context.Ts_s, inputs=["r", "y"], outputs=["u"])
+    return A, B, C, D
 
 
 def plant_ss(linear, Ts_s: float, delay_samples: int = 0):
@@ -98,6 +105,12 @@ def plant_ss(linear, Ts_s: float, delay_samples: int = 0):
     """
     import control
 
+    A, B, C, D = _plant_matrices(linear, Ts_s, delay_samples)
+    return control.ss(A, B, C, D, Ts_s, inputs=["u"], outputs=["y"])
+
+
+def _plant_matrices(linear, Ts_s: float, delay_samples: int = 0) -> tuple:
+    """``(A, B, C, D)`` of :func:`plant_ss` as numpy arrays."""
     Ad, Bd, Cd = linear.zoh(Ts_s)
     d = int(delay_samples)
     n = 2 + d
@@ -114,7 +127,42 @@ def plant_ss(linear, Ts_s: float, delay_samples: int = 0):
         B[2, 0] = 1.0
         for i in range(1, d):
             A[2 + i, 2 + i - 1] = 1.0
-    return control.ss(A, B, C, np.zeros((1, 1)), Ts_s, inputs=["u"], outputs=["y"])
+    return A, B, C, np.zeros((1, 1))
+
+
+@dataclass(frozen=True)
+class _Siso:
+    """A discrete SISO state-space system as plain arrays, for the loop analysis itself.
+
+    python-control's ``StateSpace`` is what the public functions return; the analysis needs
+    only series and feedback connections and its own frequency response (:func:`_freqresp`),
+    and importing python-control (with scipy.signal and matplotlib) takes longer than the
+    whole analysis of a tuned design, which :func:`loop_analysis` does for every margin check.
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    D: np.ndarray
+    dt: float
+
+    def then(self, other: "_Siso") -> "_Siso":
+        """``other`` driven by this system's output (python-control's ``series(self, other)``)."""
+        n1, n2 = self.A.shape[0], other.A.shape[0]
+        A = np.block([[self.A, np.zeros((n1, n2))], [other.B @ self.C, other.A]])
+        B = np.vstack([self.B, other.B @ self.D])
+        C = np.hstack([other.D @ self.C, other.C])
+        return _Siso(A, B, C, other.D @ self.D, self.dt)
+
+    def feedback(self, H: "_Siso") -> "_Siso":
+        """This system with ``H`` in its negative feedback path (``control.feedback(self, H)``)."""
+        n1, n2 = self.A.shape[0], H.A.shape[0]
+        F = np.linalg.inv(np.eye(1) + H.D @ self.D)  # u = F (r - H.C xh - H.D P.C xp)
+        A = np.block([[self.A - self.B @ F @ H.D @ self.C, -self.B @ F @ H.C],
+                      [H.B @ (self.C - self.D @ F @ H.D @ self.C), H.A - H.B @ self.D @ F @ H.C]])
+        B = np.vstack([self.B @ F, H.B @ self.D @ F])
+        C = np.hstack([self.C - self.D @ F @ H.D @ self.C, -self.D @ F @ H.C])
+        return _Siso(A, B, C, self.D @ F, self.dt)
 
 
 def _freqresp(sys, f_Hz):
@@ -378,22 +426,19 @@ def loop_analysis(controller: Controller, plant=None, *, f_Hz=None, n_freq: int 
     -------
     LoopAnalysis
     """
-    import control
-
     lin = _plant_linear(controller, plant)
     ctx = controller.context
-    K = controller_ss(controller, state=state, r=r, y=y, p=p)
-    P = plant_ss(lin, ctx.Ts_s, ctx.delay_samples)
-    Cy = -K[0, 1]
-    Cr = K[0, 0]
-    L = control.series(Cy, P)
+    Ak, Bk, Ck, Dk = _controller_matrices(controller, state=state, r=r, y=y, p=p)
+    P = _Siso(*_plant_matrices(lin, ctx.Ts_s, ctx.delay_samples), ctx.Ts_s)
+    Cy = _Siso(Ak, Bk[:, 1:2], -Ck, -Dk[:, 1:2], ctx.Ts_s)
+    Cr = _Siso(Ak, Bk[:, 0:1], Ck, Dk[:, 0:1], ctx.Ts_s)
+    L = Cy.then(P)
     f = frequency_grid(ctx.Ts_s, n_freq) if f_Hz is None else np.asarray(f_Hz, float)
     Lf = _freqresp(L, f)
     Sf = 1.0 / (1.0 + Lf)
     Tf = Lf / (1.0 + Lf)
-    Tryf = _freqresp(control.series(Cr, P), f) * Sf
+    Tryf = _freqresp(Cr.then(P), f) * Sf
     m = margins(L, f)
-    cl = closed_loop_ss(controller, lin, state=state, r=r, y=y, p=p)
     # the feedback loop's poles (reference-only feedforward states excluded, see _loop_modes)
     poles = _loop_modes(P, Cy)
     stable = bool(np.all(np.abs(poles) < 1.0 - STABILITY_TOL))
@@ -423,8 +468,6 @@ def _loop_modes(P, Cy) -> np.ndarray:
     here.  Reachability is structural: CasADi's Jacobians are exactly zero where the step
     function does not depend on an input, so no rank tolerance is involved.
     """
-    import control
-
     A = np.asarray(Cy.A, float)
     n = A.shape[0]
     if n:
@@ -436,10 +479,10 @@ def _loop_modes(P, Cy) -> np.ndarray:
                 break
             reach = grown
         idx = np.nonzero(reach)[0]
-        Cy = control.ss(A[np.ix_(idx, idx)], np.asarray(Cy.B, float)[idx],
-                        np.asarray(Cy.C, float)[:, idx], np.asarray(Cy.D, float), Cy.dt)
-    fb = control.feedback(P, Cy)
-    return np.linalg.eigvals(np.asarray(fb.A, float)) if fb.A.size else np.zeros(0)
+        Cy = _Siso(A[np.ix_(idx, idx)], np.asarray(Cy.B, float)[idx],
+                   np.asarray(Cy.C, float)[:, idx], np.asarray(Cy.D, float), Cy.dt)
+    fb = P.feedback(Cy)
+    return np.linalg.eigvals(fb.A) if fb.A.size else np.zeros(0)
 
 
 def is_stable(controller: Controller, plant=None, **lin) -> bool:
