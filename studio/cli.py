@@ -18,7 +18,7 @@ import warnings
 from studio import __version__
 from studio import outputs
 from studio.errors import StudioError
-from studio.interrupts import exit_code, signals_as_exceptions
+from studio.interrupts import exit_code, raise_if_stop_pending, signals_as_exceptions
 from studio.outputs import json_safe
 
 #: order in which commands are listed in ``studio --help`` (the design flow); others follow
@@ -73,6 +73,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             with signals_as_exceptions():
                 code = int(args.func(args) or 0)
+                raise_if_stop_pending()  # a stop a library swallowed still ends in 128 + N
         except StudioError as err:
             print(f"studio {args.command}: error: {err}", file=sys.stderr)
             return err.exit_code

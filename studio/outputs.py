@@ -78,7 +78,7 @@ from pathlib import Path
 import numpy as np
 
 from studio.errors import StudioError
-from studio.interrupts import deferring_signals, signals_deferred
+from studio.interrupts import deferring_signals, raise_if_stop_pending, signals_deferred
 
 #: every output moved into place by this process, in order (the command line says which ones
 #: were complete when a stop came)
@@ -215,6 +215,7 @@ def atomic_file(path, force: bool = False, suffix: str = ""):
     try:
         _umask_mode(tmp)
         yield tmp
+        raise_if_stop_pending()  # a stop a library swallowed while the file was made: not moved
         # a stop now waits until the file is in place (or not) and the temporary one is gone
         held = signals_deferred()
         held.__enter__()
@@ -438,6 +439,7 @@ class StagedDirectory:
             The target appeared meanwhile (without ``force``), or it holds a file of the user's
             at a path the new output writes; nothing is replaced then.
         """
+        raise_if_stop_pending()  # a stop a library swallowed while it was made: not published
         # what is there now may be replaced (if the check allows); what appears from here on is
         # another run's, and the rename below refuses to replace it
         existed = self.target.exists() or self.target.is_symlink()

@@ -344,3 +344,39 @@ def test_a_sigterm_a_library_swallowed_still_stops_the_flow_and_caches_nothing(t
     from studio.interrupts import raise_if_stop_pending
 
     raise_if_stop_pending()
+
+
+def _swallow_a_sigterm():
+    try:
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(1.0)  # the handler runs here and raises Interrupted
+    except BaseException:  # noqa: BLE001 - the library's fallback under test
+        pass
+
+
+def test_a_swallowed_sigterm_keeps_a_file_from_being_published(tmp_path):
+    """Outside the flow (a single command): the file made while the stop was swallowed is not
+    moved into place, and no temporary file is left."""
+    from studio.interrupts import signals_as_exceptions
+    from studio.outputs import atomic_file
+
+    out = tmp_path / "params.json"
+    with pytest.raises(Interrupted):
+        with signals_as_exceptions():
+            with atomic_file(out) as tmp:
+                tmp.write_text("{}")
+                _swallow_a_sigterm()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_swallowed_sigterm_ends_a_command_with_143(monkeypatch, capsys):
+    """A command that prints only (no file) and whose stop was swallowed exits 143, not 0."""
+    import studio.cli as cli
+
+    parser = cli.build_parser()
+    args = parser.parse_args(["cache", "info"])
+    monkeypatch.setattr(args, "func", lambda a: _swallow_a_sigterm() or 0)
+    monkeypatch.setattr(parser, "parse_args", lambda argv: args)
+    monkeypatch.setattr(cli, "build_parser", lambda: parser)
+    assert cli.main(["cache", "info"]) == 143
+    assert "interrupted; nothing was written" in capsys.readouterr().err
