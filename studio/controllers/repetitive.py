@@ -469,7 +469,8 @@ def resonance_pi_gains(linear, gain_margin: float = 3.0, kp_fraction: float = 0.
 
     An integral controller ``ki/s`` on ``G = g0 wn^2 / (s^2 + 2 zeta wn s + wn^2)`` crosses
     -180 deg at ``wn`` with ``|L| = ki g0 / (2 zeta wn)``; ``ki = 2 zeta wn / (g0 gm)`` gives the
-    gain margin ``gm`` there.  The proportional gain is kept at ``kp_fraction / g0`` (a
+    gain margin ``gm`` there (``zeta`` at most ``1/sqrt(2)``: a stage without a resonance peak
+    is given the gains of one that just has none).  The proportional gain is kept at ``kp_fraction / g0`` (a
     proportional loop gain of ``kp_fraction``, ``kp_fraction / (2 zeta)`` at the peak).
 
     Parameters
@@ -486,7 +487,10 @@ def resonance_pi_gains(linear, gain_margin: float = 3.0, kp_fraction: float = 0.
         ``kp_V_per_m`` (V/m), ``ti_s`` (s), ``td_s = 0`` (s) for :class:`FeedForwardPID`.
     """
     g0 = linear.static_gain_m_per_V
-    ki = 2.0 * linear.damping_ratio * linear.wn_rad_per_s / (g0 * gain_margin)
+    # the rule is the resonance's: on a stage without a resonance peak (damping ratio above
+    # 1/sqrt(2)) the peak it budgets for is absent and 2 zeta wn would overstate the room
+    zeta = min(linear.damping_ratio, 2 ** -0.5)
+    ki = 2.0 * zeta * linear.wn_rad_per_s / (g0 * gain_margin)
     kp = kp_fraction / g0
     return {"kp_V_per_m": kp, "ti_s": kp / ki, "td_s": 0.0}
 
