@@ -205,3 +205,38 @@ class Integer:
         null = " or null" if self.allow_none else ""
         return (f"expected an integer from {self.lower} to {self.upper}{null}, "
                 f"got {short_repr(value)}")
+
+
+class PlainOptions:
+    """A JSON object of plain values (str, bool, int, float, null): the structural options of
+    a controller nested in another (the base of a repetitive controller), each checked against
+    that controller's own ``option_domains`` when it is built."""
+
+    def problem(self, value) -> str | None:
+        """What is wrong with ``value`` (None: admissible)."""
+        if not isinstance(value, dict):
+            return f"expected a JSON object of options, got {short_repr(value)}"
+        for k, v in value.items():
+            if not (v is None or isinstance(v, (str, bool, int, float))):
+                return f"option {short_repr(k)}: expected a plain value, got {short_repr(v)}"
+        return None
+
+
+def option_problem(domain, value) -> str | None:
+    """What is wrong with the option value ``value`` for ``domain`` (None: admissible).
+
+    ``domain`` is a :class:`Flag`, :class:`Choice` or :class:`Integer` (their own
+    ``problem``), or a :class:`Domain` for a numeric option (a period in s, say): a JSON number,
+    not a bool, inside it.
+    """
+    if not isinstance(domain, Domain):
+        return domain.problem(value)
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return f"expected a number, got {short_repr(value)}"
+    try:
+        v = float(value)
+    except OverflowError:
+        v = math.inf
+    if not domain.contains(v):
+        return f"must be {domain.describe()}, got {short_repr(value)}"
+    return None

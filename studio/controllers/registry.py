@@ -8,8 +8,10 @@ only affects its own names.
 from __future__ import annotations
 
 import importlib
+import math
 
 from studio.controllers.base import ControlContext, Controller
+from studio.controllers.domains import Choice, PlainOptions, option_problem, short_repr
 from studio.errors import DesignError
 
 #: Controller name -> ``(module, class)``.
@@ -33,8 +35,23 @@ CONTROLLERS: dict[str, tuple[str, str]] = {
 #: the thesis' controllers, in the order of its Table 2: what ``studio run`` and ``studio compare``
 #: design by default
 THESIS_CONTROLLERS = ("ff", "ff-pid", "imc", "imc2dof", "mimc", "fuzzy")
-#: the controllers a user designs (tunes, compares, exports): the thesis' and the plain PID
-DESIGNABLE = THESIS_CONTROLLERS + ("pid",)
+#: controllers beyond the thesis' for lightly damped stages and periodic scans: the damped
+#: tracking loop (:mod:`studio.controllers.damping`) and the plug-in repetitive controller
+#: (:mod:`studio.controllers.repetitive`, tuned by its own grid search and needing a periodic
+#: reference)
+SCAN_CONTROLLERS = ("damped-pi", "rc")
+#: the controllers a user designs (tunes, compares, exports): the thesis', the plain PID and
+#: :data:`SCAN_CONTROLLERS`
+DESIGNABLE = THESIS_CONTROLLERS + ("pid",) + SCAN_CONTROLLERS
+#: controllers that repeat the reference's period (refused on an aperiodic reference)
+PERIODIC = ("rc",)
+#: the controllers a repetitive controller can be plugged into (registry names)
+RC_BASES = ("ff-pid", "pid", "imc", "imc2dof", "mimc", "fuzzy", "damped-pi")
+#: the options of ``rc`` naming its base controller and the base's own options, as a parameters
+#: file records them (:mod:`studio.controllers.rc_options`)
+RC_BASE_KEY, RC_BASE_OPTIONS_KEY = "base", "base_options"
+#: relative tolerance of a recorded ``rc`` period against the problem's, dimensionless
+PERIOD_RTOL = 1e-9
 #: what ``studio codegen`` exports: the designable controllers and a wave table (``table``, from
 #: a file of :mod:`studio.controllers.table_file`)
 CODEGEN = DESIGNABLE + ("table",)
@@ -133,16 +150,134 @@ def make_controller(name: str, context: ControlContext, params: dict | None = No
 def build_controller(problem, name: str, params: dict | None = None, **options) -> Controller:
     """The controller ``name`` designed for ``problem`` (:func:`make_controller` with the
     problem's :func:`studio.simulate.control_context`: period, voltage limits, nominal model,
-    delay)."""
+    delay).
+
+    For ``"rc"`` the period defaults to the reference's; a recorded ``period_s`` must be the
+    reference's, and ``base``/``base_options`` (a registry name and its options, as a
+    parameters file records them, :mod:`studio.controllers.rc_options`) rebuild the base, its
+    parameters taken from ``params``.  The controller's ``options`` are then those names, not
+    the base object.
+
+    Raises
+    ------
+    DesignError
+        As :func:`make_controller`; for ``"rc"`` also an aperiodic reference or a recorded period
+        that is not the reference's (one line naming the fix).
+    """
     from studio.simulate import control_context
 
-    if name == "rc" and "period_s" not in options:
+    if name != "rc":
+        return make_controller(name, control_context(problem), params, **options)
+    if "period_s" in options:
+        check_rc_period(options["period_s"], problem)
+    else:
         period = problem.reference_period_s()
         if period is None:
             raise DesignError("controller 'rc' repeats the reference's period; the problem's "
-                              "reference is not periodic (use sine, triangle or rectified_sine)")
+                              f"reference '{problem.reference.signal}' is not periodic (use "
+                              "sine, triangle or rectified_sine)")
         options["period_s"] = period
-    return make_controller(name, control_context(problem), params, **options)
+    ctx = control_context(problem)
+    ctrl = make_controller(name, ctx, params, **rc_constructor_options(ctx, params, options))
+    ctrl.options = {k: v for k, v in options.items() if not isinstance(v, Controller)}
+    return ctrl
+
+
+def option_domains(name: str) -> dict:
+    """The structural options a parameters file may record for controller ``name``: its class's
+    ``option_domains`` and, for ``"rc"``, its base by name and the base's options."""
+    extra = {}
+    if name == "rc":
+        extra = {RC_BASE_KEY: Choice(RC_BASES), RC_BASE_OPTIONS_KEY: PlainOptions()}
+    return {**controller_class(name).option_domains, **extra}
+
+
+def registry_name(controller: Controller) -> str:
+    """The registry name of ``controller``'s class (its own ``name`` when that is registered
+    for the class).
+
+    Raises
+    ------
+    DesignError
+        The class is not in :data:`CONTROLLERS`.
+    """
+    own = getattr(controller, "name", None)
+    if own in CONTROLLERS and controller_class(own) is type(controller):
+        return own
+    for name, (module, cls) in CONTROLLERS.items():
+        if type(controller).__module__ == module and type(controller).__name__ == cls:
+            return name
+    raise DesignError(f"controller class {type(controller).__name__} is not registered; a "
+                      "parameters file cannot name it")
+
+
+def rc_base(context: ControlContext, name: str, params: dict | None,
+            options: dict | None = None) -> Controller:
+    """The base ``name`` of a repetitive controller for ``context``, its parameters taken from
+    ``params`` (the repetitive controller's, which hold the base's under their own names).
+
+    Raises
+    ------
+    DesignError
+        ``name`` not in :data:`RC_BASES`, or an unknown or inadmissible base option.
+    """
+    options = dict(options or {})
+    if name not in RC_BASES:
+        raise DesignError(f"rc: base {name!r} cannot carry a repetitive controller; use one of "
+                          f"{', '.join(RC_BASES)}")
+    domains = controller_class(name).option_domains
+    for key, value in options.items():
+        if key not in domains:
+            raise DesignError(f"rc: base {name!r} has no option {key!r} (known: "
+                              f"{list(domains)})")
+        problem = option_problem(domains[key], value)
+        if problem is not None:
+            raise DesignError(f"rc: base option {key}: {problem}")
+    template = make_controller(name, context, None, **options)
+    own = {k: params[k] for k in template.param_names if params and k in params}
+    return make_controller(name, context, own, **options) if own else template
+
+
+def rc_constructor_options(context: ControlContext, params: dict | None, options: dict) -> dict:
+    """The keywords of :class:`~studio.controllers.repetitive.RepetitiveController` for recorded
+    ``options``: ``base`` (a name) and ``base_options`` become the base controller
+    (:func:`rc_base`); every other option is passed as it is (an object ``base`` too)."""
+    opts = dict(options)
+    base = opts.pop(RC_BASE_KEY, None)
+    base_opts = opts.pop(RC_BASE_OPTIONS_KEY, None) or {}
+    if isinstance(base, str):
+        opts[RC_BASE_KEY] = rc_base(context, base, params, base_opts)
+    elif base is not None:
+        opts[RC_BASE_KEY] = base
+    elif base_opts:
+        raise DesignError("rc: base_options without base; name the base controller too")
+    return opts
+
+
+def check_rc_period(recorded_s, problem) -> None:
+    """Refuse a repetitive controller made for period ``recorded_s`` (s) on ``problem`` when the
+    problem's reference is aperiodic or has another period (it learns one period).
+
+    Raises
+    ------
+    DesignError
+        One line naming the option and the fix.
+    """
+    period = problem.reference_period_s()
+    if period is None:
+        raise DesignError(f"controller 'rc' (period_s = {short_repr(recorded_s)} s) repeats the "
+                          f"reference's period; the problem's reference "
+                          f"'{problem.reference.signal}' is not periodic: use a sine, triangle "
+                          "or rectified_sine reference")
+    try:
+        value = float(recorded_s)
+    except (TypeError, ValueError):
+        raise DesignError(f"rc: period_s must be a number of s, got {short_repr(recorded_s)}") \
+            from None
+    if not math.isfinite(value) or abs(value - period) > PERIOD_RTOL * period:
+        raise DesignError(f"rc: period_s = {short_repr(recorded_s)} s is not the problem's "
+                          f"reference period {period!r} s (the controller learns one period); "
+                          "re-tune it for this problem")
 
 
 def _host(controller: Controller) -> Controller:

@@ -9,7 +9,11 @@ loaded problem:
 - the file: UTF-8 JSON, an object of the format :data:`FORMAT`, no duplicate and no unknown keys;
 - ``controller``: a registered name (:mod:`studio.controllers.registry`), the one asked for;
 - ``options``: only the structural options the controller class records
-  (``option_domains``), each of the right type and value;
+  (``option_domains``), each of the right type and value; a repetitive controller (``rc``)
+  records its period ``period_s`` (s, which must be the problem's reference period: a file for
+  an aperiodic reference is refused), ``lead_samples``, ``q_sections`` and its base controller
+  by name (``base``, with ``base_options``; :mod:`studio.controllers.rc_options`), so every
+  reader rebuilds exactly the tuned controller;
 - ``params``: exactly the controller's parameter names for the problem and options (a missing
   one is not silently replaced by its default), every value a finite number (not a bool or a
   string) inside its domain (:meth:`studio.controllers.base.Controller.param_problems`);
@@ -32,7 +36,7 @@ import json
 from pathlib import Path
 
 from studio.controllers.domains import (DuplicateKey, check_made_for, no_duplicate_keys,
-                                       short_repr, shown_key)
+                                       option_problem, short_repr, shown_key)
 from studio.errors import StudioError
 
 FORMAT = "piezo-studio/controller-params/1"
@@ -92,7 +96,7 @@ def load_params(path: str | Path, controller: str | None = None, problem=None,
     doc = _read_json(path)
     _check_layout(doc, path)
     cls = _check_controller(doc["controller"], controller, path)
-    _check_options(doc["options"], cls, path)
+    _check_options(doc["options"], cls, path, doc["controller"])
     values = _numbers(doc["params"], path)
     _check_feedforward(doc, feedforward, path)
     if problem is not None:
@@ -178,15 +182,19 @@ def _check_controller(name: str, expected: str | None, path: Path) -> type:
         raise StudioError(exc.message, where=f"{path}: controller") from None
 
 
-def _check_options(options: dict, cls: type, path: Path) -> None:
-    """Only the options ``cls`` records (``option_domains``), each admissible."""
-    domains = cls.option_domains
+def _check_options(options: dict, cls: type, path: Path, name: str) -> None:
+    """Only the options controller ``name`` (of class ``cls``) records, each admissible
+    (:func:`studio.controllers.registry.option_domains`: the class's ``option_domains``; for
+    ``rc`` also its base by name)."""
+    from studio.controllers.registry import option_domains
+
+    domains = option_domains(name)
     for key, value in options.items():
         if key not in domains:
             known = f"known: {list(domains)}" if domains else "it takes none"
             raise StudioError(f"unknown option for controller {cls.name!r} ({known})",
                               where=f"{path}: options.{_key(key)}")
-        problem = domains[key].problem(value)
+        problem = option_problem(domains[key], value)
         if problem is not None:
             raise StudioError(problem, where=f"{path}: options.{key}")
 

@@ -18,7 +18,6 @@ gain and phase margins of the nominal loop (``min_gain_margin_dB``, ``min_phase_
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
 
 import numpy as np
 from scipy import optimize
@@ -28,66 +27,22 @@ from studio.controllers.registry import (FILTER_ORDER, FILTER_SHAPE, TABLE_HOSTS
 from studio.errors import DesignError, SolverError
 from studio.progress import bar as progress_bar
 from studio.tune.objective import Scaling, TuningObjective, aggregate
+from studio.tune.result import MAX_SATURATION_FRACTION, TuneResult
 
 #: reported constraints (defaults; a tuning run states the values it used)
-MAX_SATURATION_FRACTION = 0.02
 MIN_GAIN_MARGIN_DB = 6.0
 MIN_PHASE_MARGIN_DEG = 30.0
+#: the modulus margin ``min |1 + L|`` a loop with several gain crossovers must keep: it
+#: guarantees a gain margin of at least 6 dB (``1/(1 - 0.5)``) and a phase margin of at least
+#: 29 deg (``2 asin(0.5/2)``) at every crossover, whatever the phase's wrapping
+MIN_STABILITY_MARGIN = 0.5
+#: controllers whose loop crosses 0 dB several times by design, checked by the modulus margin
+#: instead of the first-crossover margins: the damping filter of ``damped-pi`` crosses near the
+#: resonance with the loop's phase near +20 deg, which the phase margin reports as -160 deg
+#: (the angle of -L) although that crossover is 160 deg away from -1
+MODULUS_MARGIN = ("damped-pi",)
 
 FILTER_ORDERS = (2, 3, 4)
-
-
-@dataclass
-class TuneResult:
-    """Outcome of a tuning run (all errors in m, voltages in V, times in s).
-
-    ``feedforward`` is the set-point path the feedback was tuned with: ``"inverse"`` (the
-    controller's inverse-model feedforward) or ``"optimal"`` (the nominal optimal-feedforward
-    table, :func:`tune`); with ``"optimal"``, ``params`` holds every parameter of the named
-    controller, its ``ff_*`` ones at their defaults (unused: the table replaces that model).
-    """
-
-    controller: str
-    options: dict
-    params: dict
-    tuned: list
-    objective: str
-    optimizer: str
-    rms_m: float
-    pp_m: float
-    worst_rms_m: float
-    mean_rms_m: float
-    scenario_rms_m: list
-    scenario_pp_m: list
-    u_min_V: float
-    u_max_V: float
-    saturation_fraction: float
-    margins: dict
-    constraints: dict
-    evaluations: int
-    wall_s: float
-    converged: bool
-    message: str
-    history: list = field(default_factory=list)
-    feedforward: str = "inverse"
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        if self.feedforward == "inverse":   # the inverse model's results read as before
-            del d["feedforward"]
-        return d
-
-    def summary(self) -> dict:
-        """The ``--json`` object of ``studio tune``."""
-        keys = ["controller", "params", "objective", "rms_m", "pp_m", "worst_rms_m", "u_min_V",
-                "u_max_V", "margins", "evaluations", "wall_s"]
-        d = {k: getattr(self, k) for k in keys}
-        d.update({"options": self.options, "optimizer": self.optimizer,
-                  "mean_rms_m": self.mean_rms_m, "constraints": self.constraints,
-                  "converged": self.converged, "message": self.message})
-        if self.feedforward != "inverse":
-            d["feedforward"] = self.feedforward
-        return d
 
 
 def default_horizon_s(problem) -> float:
@@ -137,15 +92,22 @@ def _margins(problem, controller, memo: dict | None = None) -> dict:
     else:
         keep = {k: v for k, v in d.items() if not isinstance(v, (list, dict))}
         keep["available"] = True
+        if controller.name in MODULUS_MARGIN:
+            keep["criterion"] = "modulus"
     if memo is not None:
         memo[key] = dict(keep)
     return keep
 
 
 def margins_ok(m: dict) -> bool:
-    """Stable, and the stated margins where the loop has crossovers (None: no crossover)."""
+    """Stable, and the stated margins where the loop has crossovers (None: no crossover); for
+    a loop checked by its modulus margin (``criterion = "modulus"``, :data:`MODULUS_MARGIN`),
+    stable with ``min |1 + L| >= MIN_STABILITY_MARGIN``."""
     if not m.get("available"):
         return True
+    if m.get("criterion") == "modulus":
+        sm = m.get("stability_margin")
+        return bool(m.get("stable", True) and sm is not None and sm >= MIN_STABILITY_MARGIN)
     gm, pm = m.get("gain_margin_dB"), m.get("phase_margin_deg")
     return bool(m.get("stable", True) and (gm is None or gm >= MIN_GAIN_MARGIN_DB)
                 and (pm is None or pm >= MIN_PHASE_MARGIN_DEG))
@@ -267,8 +229,12 @@ def tune(problem, name: str, *, filter_order: int | None = None, filter_type: st
          optimizer: str = "gradient", seed: int | None = None, horizon_s: float | None = None,
          max_iter: int | None = None, executor=None, progress: bool = False,
          jit: bool = True, feedforward: str = "inverse",
-         table_V: np.ndarray | None = None) -> TuneResult:
+         table_V: np.ndarray | None = None, base: str | None = None) -> TuneResult:
     """Tune controller ``name`` for ``problem``; see the module docstring.
+
+    ``"rc"`` is tuned by its own grid search (:func:`studio.tune.repetitive.tune_repetitive`,
+    on the worst scenario): ``optimizer``, ``seed``, ``horizon_s``, ``max_iter`` and ``jit`` do
+    not apply to it and are not used.
 
     Parameters
     ----------
@@ -299,7 +265,15 @@ def tune(problem, name: str, *, filter_order: int | None = None, filter_type: st
         before tuning and played by every scenario of the objective and of the evaluation.
     table_V : numpy.ndarray, optional
         That table, ``(N,)`` in V over the problem's horizon (default: computed here).
+    base : str, optional
+        ``"rc"`` only: the base controller's registry name (default the repetitive module's).
     """
+    if name == "rc":
+        return _tune_rc(problem, filter_order=filter_order, filter_type=filter_type,
+                        objective=objective, executor=executor, progress=progress,
+                        feedforward=feedforward, table_V=table_V, base=base)
+    if base is not None:
+        raise DesignError(f"a base controller applies to rc, not to {name!r}")
     if feedforward not in ("inverse", "optimal"):
         raise DesignError(f"feedforward must be 'inverse' or 'optimal', got {feedforward!r}")
     if feedforward == "optimal":
@@ -362,6 +336,20 @@ def tune(problem, name: str, *, filter_order: int | None = None, filter_type: st
                         progress=progress, jit=jit)
 
 
+def _tune_rc(problem, *, filter_order, filter_type, objective, executor, progress, feedforward,
+             table_V, base) -> TuneResult:
+    """:func:`tune` of ``"rc"``: refuses the options its grid search has no use for."""
+    from studio.tune.repetitive import tune_repetitive
+
+    if filter_order is not None or filter_type is not None:
+        raise DesignError("--filter-order and --filter apply to the IMC family, not to rc")
+    if feedforward != "inverse" or table_V is not None:
+        raise DesignError("rc plugs into its base's inverse-model feedforward; "
+                          "feedforward='optimal' does not apply")
+    return tune_repetitive(problem, base=base, objective=objective, executor=executor,
+                           progress=progress)
+
+
 def tune_factory(problem, factory, name: str, options: dict, *, objective: str = "worst",
                  optimizer: str = "gradient", seed: int | None = None,
                  horizon_s: float | None = None, max_iter: int | None = None, executor=None,
@@ -409,7 +397,10 @@ def tune_factory(problem, factory, name: str, options: dict, *, objective: str =
     margins = _margins(problem, controller, margin_memo)
     cons = {"max_saturation_fraction": MAX_SATURATION_FRACTION,
             "saturation_ok": ev["saturation_fraction"] <= MAX_SATURATION_FRACTION}
-    if margins.get("available"):
+    if margins.get("criterion") == "modulus":
+        cons.update({"min_stability_margin": MIN_STABILITY_MARGIN,
+                     "margins_ok": margins_ok(margins)})
+    elif margins.get("available"):
         cons.update({"min_gain_margin_dB": MIN_GAIN_MARGIN_DB,
                      "min_phase_margin_deg": MIN_PHASE_MARGIN_DEG,
                      "margins_ok": margins_ok(margins)})
