@@ -44,6 +44,7 @@ from studio.codegen.design import build, controller_options, describe, input_lim
 from studio.codegen.errors import CodegenError
 from studio.codegen.export import PRECISIONS, export_controller
 from studio.codegen.loop import check_loop, loop_check_ok, loop_time, make_loop
+from studio.codegen.memory import module_memory
 from studio.codegen.paths import moved, relative_paths
 from studio.codegen.sil import CController
 from studio.codegen.sil_compare import SilComparison, sil_compare
@@ -107,6 +108,9 @@ class CodegenResult:
         (:meth:`studio.codegen.table_learning.TableLearning.to_dict`), with ``verify`` the
         largest difference of the compiled update from the law (``max_abs_dtable_V``, 0:
         bitwise).
+    memory : dict or None
+        The module's memory for a controller with a long state (``rc``:
+        :func:`studio.codegen.memory.module_memory`).
     """
 
     controller: str
@@ -125,6 +129,7 @@ class CodegenResult:
     wall_s: float = 0.0
     preview_samples: int = 0
     learning: dict | None = None
+    memory: dict | None = None
 
     @property
     def files(self) -> list[Path]:
@@ -218,6 +223,8 @@ class CodegenResult:
         }
         if self.learning is not None:
             d["learning"] = self.learning
+        if self.memory is not None:
+            d["memory"] = self.memory
         return relative_paths(d, e.out_dir)
 
 
@@ -358,7 +365,8 @@ def codegen(problem, controller_name: str, params=None, options: dict | None = N
             raise CodegenError(f"controller '{controller_name}' cannot be exported: {exc}") \
                 from None
         res = CodegenResult(controller_name, options, dict(controller.params), precision,
-                            problem.name, out, export, preview_samples=controller.preview_samples)
+                            problem.name, out, export, preview_samples=controller.preview_samples,
+                            memory=module_memory(controller, precision))
         if verify:
             _verify(res, problem, controller, tmp, sil_horizon_s, check_loop_horizon_s,
                     compilers, callgrind_steps, say)

@@ -79,6 +79,15 @@ def _verdict(ok) -> str:
     return "skipped" if ok is None else ("ok" if ok else "FAILED")
 
 
+def memory_line(mem: dict) -> str:
+    """The text line of a module's memory (:func:`studio.codegen.memory.module_memory`)."""
+    return (f"  memory: a period of {mem['period_samples']} samples; {mem['c_state_bytes']} "
+            f"bytes of state in <prefix>_state, {mem['c_initial_state_bytes']} bytes of const "
+            f"initial state, {mem['c_step_stack_bytes']} bytes of stack per step: "
+            f"{100 * mem['c_c6713_l2_fraction']:.2f} % of the C6713's L2, "
+            f"{100 * mem['c_stm32f407_sram_fraction']:.2f} % of an STM32F407's SRAM")
+
+
 def run(args) -> int:
     from studio.cli import emit_json
     from studio.codegen.flow import codegen
@@ -119,6 +128,8 @@ def run(args) -> int:
                   f"{lr['macs_per_update']} multiply-adds per update"
                   + ("" if "max_abs_dtable_V" not in lr else
                      f"; C update vs law {lr['max_abs_dtable_V']:.3g} V"))
+        if res.memory is not None:
+            print(memory_line(res.memory))
         for w in d["warnings"]:
             print(f"  warning: {w}")
         if res.verify_result is not None:

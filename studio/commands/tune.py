@@ -1,4 +1,11 @@
-"""``studio tune CONTROLLER``: robust tuning over the problem's scenario set."""
+"""``studio tune CONTROLLER``: robust tuning over the problem's scenario set.
+
+``studio tune ilc`` learns a voltage table (:func:`run_ilc_command`); ``studio tune rc`` runs the
+repetitive controller's own grid search (:func:`run_rc_command`,
+:func:`studio.tune.repetitive.tune_repetitive`); every other controller goes through the generic
+tuner (:func:`studio.tune.tuner.tune`).  ``--out`` writes the same parameters file for all of
+them (:mod:`studio.tune.params_file`).
+"""
 
 from __future__ import annotations
 
@@ -12,7 +19,10 @@ from studio.limits import MAX_TRIALS, MAX_WORKERS
 from studio.outputs import write_text
 
 from studio.controllers.registry import DESIGNABLE as CONTROLLER_NAMES
-from studio.controllers.registry import FILTER_ORDER, TABLE_HOSTS
+from studio.controllers.registry import FILTER_ORDER, RC_BASES, TABLE_HOSTS
+
+#: the base of ``studio tune ilc`` when ``--base`` is not given
+ILC_DEFAULT_BASE = "ff"
 
 
 def add_parser(sub):
@@ -22,7 +32,9 @@ def add_parser(sub):
                                    "parameter-variation scenarios, full I/O chain in the loop.")
     p.add_argument("controller", choices=CONTROLLER_NAMES + ("ilc",), metavar="CONTROLLER",
                    help=f"one of {', '.join(CONTROLLER_NAMES)}, or ilc (iterative learning of "
-                        "a voltage table over trials of the reference)")
+                        "a voltage table over trials of the reference); rc (repetitive control, "
+                        "a periodic reference) is tuned by its own grid of learning gain, phase "
+                        "lead and Q filter")
     add_problem(p)
     p.add_argument("--filter-order", type=filter_order_type(), default=None, metavar="N",
                    help="IMC filter order (imc, imc2dof, mimc); default: enumerate 2, 3, 4")
@@ -54,9 +66,13 @@ def add_parser(sub):
                         "simulate --params FILE --feedforward optimal'); ilc: the first table")
     p.add_argument("--trials", type=count_type(MAX_TRIALS, "MAX_TRIALS"), default=10, metavar="N",
                    help="ilc: learning trials after the first (default 10)")
-    p.add_argument("--base", default="ff", metavar="NAME", choices=tuple(TABLE_HOSTS),
+    p.add_argument("--base", default=None, metavar="NAME",
+                   choices=tuple(dict.fromkeys((*TABLE_HOSTS, *RC_BASES))),
                    help="ilc: the feedback under the table: ff (none, default), ff-pid, pid, "
-                        "imc, imc2dof, fuzzy (their default parameters)")
+                        "imc, imc2dof, fuzzy (their default parameters); rc: the tracking "
+                        f"controller it plugs into, one of {', '.join(RC_BASES)} (its default "
+                        "parameters; default: feedforward + a PI sized by the stage's "
+                        "resonance)")
     add_force(p)
     add_json(p)
     p.set_defaults(func=run)
@@ -83,7 +99,11 @@ def run_ilc_command(args, problem) -> int:
         from studio.tune.optimal_ff import optimal_feedforward
 
         start, table = "optimal", optimal_feedforward(problem, scenarios=[{}]).u_cmd_V
-    result = run_ilc(problem, args.base, trials=args.trials, seed=args.seed, start=start,
+    base = ILC_DEFAULT_BASE if args.base is None else args.base
+    if base not in TABLE_HOSTS:
+        raise StudioError(f"ilc learns a table under one of {', '.join(TABLE_HOSTS)}, not "
+                          f"'{base}'", where="--base")
+    result = run_ilc(problem, base, trials=args.trials, seed=args.seed, start=start,
                      start_table_V=table,
                      progress=(lambda line: print(line, file=sys.stderr)) if show else None,
                      **opts)
@@ -105,6 +125,73 @@ def run_ilc_command(args, problem) -> int:
     return 0
 
 
+#: options of ``studio tune`` that the repetitive controller's grid search has no use for:
+#: attribute -> (the option, the value it has when not given)
+RC_UNUSED = {"optimizer": ("--optimizer", "gradient"), "objective": ("--objective", "worst"),
+             "max_iter": ("--max-iter", None), "horizon_s": ("--horizon-s", None),
+             "seed": ("--seed", None), "filter_order": ("--filter-order", None),
+             "filter_type": ("--filter", None), "feedforward": ("--feedforward", "inverse"),
+             "workers": ("--workers", None), "scheduler": ("--scheduler", None)}
+
+
+def run_rc_command(args, problem) -> int:
+    """``studio tune rc``: the repetitive controller's grid search
+    (:func:`studio.tune.repetitive.tune_repetitive`); ``--out FILE`` writes its parameters file
+    with the options that rebuild it (period, lead, Q sections, base)."""
+    from studio.cli import emit_json
+    from studio.errors import StudioError
+    from studio.tune.params_file import params_document
+    from studio.tune.repetitive import require_periodic, tune_repetitive
+
+    for attr, (flag, unset) in RC_UNUSED.items():
+        if getattr(args, attr) != unset:
+            raise StudioError(f"rc is tuned by a grid of learning gain, phase lead and Q filter "
+                              f"on the worst scenario's last period; {flag} does not apply: "
+                              "drop it", where=flag)
+    if args.trials != 10:
+        raise StudioError("--trials belongs to ilc; drop it", where="--trials")
+    try:
+        require_periodic(problem)
+    except StudioError as exc:
+        raise StudioError(exc.message, where=f"{problem.path}: reference.signal") from None
+    if args.out:
+        from studio.outputs import check_out_file
+
+        check_out_file(args.out, args.force)
+    result = tune_repetitive(problem, base=args.base,
+                             progress=sys.stderr.isatty() and not args.json)
+    if args.out:
+        write_text(args.out, json.dumps(params_document(result, problem), indent=2) + "\n",
+                   force=args.force)
+    if args.json:
+        emit_json(result.summary())
+        return 0
+    print_rc(result, args.out)
+    return 0
+
+
+def print_rc(result, out: str | None) -> None:
+    """The text output of ``studio tune rc``: options, parameters, errors, memory."""
+    rc = result.extra["rc"]
+    opts = ", ".join(f"{k} {v}" for k, v in result.options.items())
+    print(f"rc tuned (grid, {result.evaluations} candidates simulated, {result.wall_s:.1f} s): "
+          f"{opts}")
+    for k, v in result.params.items():
+        print(f"  {k:24s} {v:.6g}")
+    st = rc["stability"]
+    print(f"  small-gain factor {st.get('max_factor', float('nan')):.4f} (< 1: stable on every "
+          f"scenario); Q cutoff {rc.get('q_cutoff_Hz', float('nan')):.4g} Hz")
+    print(f"  last period: worst RMS {rc['worst_last_period_rms_m'] * 1e9:.3f} nm, nominal "
+          f"{rc['nominal_last_period_rms_m'] * 1e9:.3f} nm; whole horizon: worst RMS "
+          f"{result.worst_rms_m * 1e9:.3f} nm, nominal {result.rms_m * 1e9:.3f} nm")
+    mem = rc["memory"]
+    print(f"  memory: {mem['state_floats']} floats of state ({mem['state_bytes']} bytes: "
+          f"{100 * mem['c6713_l2_fraction']:.2f} % of the C6713's L2, "
+          f"{100 * mem['stm32f407_sram_fraction']:.2f} % of an STM32F407's SRAM)")
+    if out:
+        print(f"  wrote {out}")
+
+
 def run(args) -> int:
     from studio.cli import emit_json
     from studio.errors import StudioError
@@ -115,6 +202,11 @@ def run(args) -> int:
     problem = load(args)
     if args.controller == "ilc":
         return run_ilc_command(args, problem)
+    if args.controller == "rc":
+        return run_rc_command(args, problem)
+    if args.base is not None:
+        raise StudioError(f"--base belongs to ilc and rc, not to {args.controller}; drop it",
+                          where="--base")
     if args.feedforward != "inverse" and (args.controller not in TABLE_HOSTS
                                           or args.controller == "ff"):
         hosts = [n for n in TABLE_HOSTS if n != "ff"]

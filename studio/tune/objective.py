@@ -53,7 +53,9 @@ class Scaling:
     """Map between the optimiser's variables and controller parameters.
 
     A parameter with a positive lower bound is optimised as ``log10`` of its value (gains and time
-    constants span decades); one whose range includes 0 or negatives, linearly.
+    constants span decades); one whose range lies below zero (a gain whose sign the design
+    chose, such as a damping filter's in positive feedback) as ``log10`` of its magnitude; one
+    whose range includes 0 and negatives, linearly.
     """
 
     names: tuple
@@ -63,6 +65,8 @@ class Scaling:
     #: parameters whose true lower bound is 0: at the floor of their log range they are exactly 0
     #: (an integral gain at the floor is switched off, not left as a pole a hair inside z = 1)
     zero_at_floor: np.ndarray | None = None
+    #: parameters optimised as ``log10(-value)`` (their whole range is negative)
+    negative: np.ndarray | None = None
 
     @classmethod
     def from_bounds(cls, bounds: dict) -> "Scaling":
@@ -79,36 +83,58 @@ class Scaling:
         zero_low = (lo == 0) & (hi > 0)
         lo = np.where(zero_low, hi * ZERO_FLOOR, lo)
         log = lo > 0
-        return cls(names, lo, hi, log, zero_low)
+        return cls(names, lo, hi, log, zero_low, hi < 0)
+
+    def negative_mask(self) -> np.ndarray:
+        """Which parameters are optimised as ``log10(-value)`` (bool per name)."""
+        return np.zeros(len(self.names), bool) if self.negative is None else self.negative
+
+    def _magnitude_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """``log10`` bounds of the magnitude of every log-scaled parameter (1 elsewhere)."""
+        neg = self.negative_mask()
+        a = np.where(neg, -self.upper, np.where(self.log, self.lower, 1.0))
+        b = np.where(neg, -self.lower, np.where(self.log, self.upper, 1.0))
+        return np.log10(a), np.log10(b)
 
     @property
     def z_lower(self) -> np.ndarray:
-        return np.where(self.log, np.log10(np.where(self.log, self.lower, 1.0)), self.lower)
+        lg = self.log | self.negative_mask()
+        return np.where(lg, self._magnitude_bounds()[0], self.lower)
 
     @property
     def z_upper(self) -> np.ndarray:
-        return np.where(self.log, np.log10(np.where(self.log, self.upper, 1.0)), self.upper)
+        lg = self.log | self.negative_mask()
+        return np.where(lg, self._magnitude_bounds()[1], self.upper)
 
     def _floor(self):
         return np.zeros(len(self.names), bool) if self.zero_at_floor is None else self.zero_at_floor
 
     def to_params(self, z) -> dict:
         z = np.asarray(z, float)
-        v = np.where(self.log, 10.0 ** z, z)
+        v = np.where(self.log, 10.0 ** z, np.where(self.negative_mask(), -(10.0 ** z), z))
         v = np.where(self._floor() & (z <= self.z_lower + FLOOR_BAND), 0.0, v)
         return {n: float(x) for n, x in zip(self.names, v)}
 
     def to_z(self, params: dict) -> np.ndarray:
         v = np.array([params[n] for n in self.names], float)
         v = np.clip(v, self.lower, self.upper)
-        return np.where(self.log, np.log10(np.where(self.log, v, 1.0)), v)
+        neg = self.negative_mask()
+        return np.where(self.log, np.log10(np.where(self.log, v, 1.0)),
+                        np.where(neg, np.log10(np.where(neg, -v, 1.0)), v))
 
     def symbolic(self, z: ca.MX):
         """Parameter values as CasADi expressions of ``z``."""
-        floor = self._floor()
+        floor, neg = self._floor(), self.negative_mask()
         zl = self.z_lower
-        return [ca.if_else(z[i] <= zl[i] + FLOOR_BAND, 0.0, 10 ** z[i]) if floor[i]
-                else (10 ** z[i] if self.log[i] else z[i]) for i in range(len(self.names))]
+
+        def one(i):
+            if floor[i]:
+                return ca.if_else(z[i] <= zl[i] + FLOOR_BAND, 0.0, 10 ** z[i])
+            if self.log[i]:
+                return 10 ** z[i]
+            return -(10 ** z[i]) if neg[i] else z[i]
+
+        return [one(i) for i in range(len(self.names))]
 
 
 class TuningObjective:
@@ -258,6 +284,9 @@ class TuningObjective:
             # at a zero floor the value is 0 but the derivative is the one just above it, so a
             # gradient step can leave the floor
             scale[i] = 10.0 ** z[i] * np.log(10.0) if self.scaling.log[i] else 1.0
+        # a negative range: value = -10**z
+        neg = self.scaling.negative_mask()
+        scale = np.where(neg, -(10.0 ** np.asarray(z, float)) * np.log(10.0), scale)
         return pvec, np.diag(scale)
 
     def value_and_jacobian(self, z):

@@ -62,6 +62,29 @@ def _base(problem, base: str | None, base_options: dict | None):
     return rc_base(control_context(problem), base, None, base_options)
 
 
+def _unstable_base(problem, base_ctrl, base: str | None) -> None:
+    """Refuse a base whose own loop is unstable on the nominal stage (the repetitive loop needs
+    a stable base), naming the option that chooses another.
+
+    Raises
+    ------
+    DesignError
+        The base loop is unstable.
+    """
+    from studio.controllers.analysis import is_stable
+    from studio.controllers.registry import RC_BASES
+    from studio.controllers.repetitive import default_base
+    from studio.simulate import control_context
+
+    ctrl = base_ctrl if base_ctrl is not None else default_base(control_context(problem))
+    if not is_stable(ctrl):
+        what = f"base '{base}'" if base else "the default base (feedforward + a PI sized by " \
+                                             "the stage's resonance)"
+        raise DesignError(f"rc: {what} does not stabilise this stage's loop, so no repetitive "
+                          f"loop on it is stable; choose another base (studio tune rc --base, "
+                          f"[flow] rc_base) among {', '.join(RC_BASES)}")
+
+
 def rc_summary(tuned: dict, controller) -> dict:
     """``extra["rc"]`` of a tuning: the tuner's numbers, its stability dict and the memory.
 
@@ -143,7 +166,11 @@ def tune_repetitive(problem, *, base: str | None = None, base_options: dict | No
     scenarios = problem.scenarios()
     base_ctrl = _base(problem, base, base_options)
     with progress_bar("tuning rc (grid of gain, lead and Q filter)", None, enabled=progress):
-        tuned = tune_rc(problem, base_ctrl, scenarios=scenarios, **(grid or {}))
+        try:
+            tuned = tune_rc(problem, base_ctrl, scenarios=scenarios, **(grid or {}))
+        except DesignError as exc:
+            _unstable_base(problem, base_ctrl, base)
+            raise exc from None
     options = recorded_options(tuned["controller"], tuned)
     controller = build_controller(problem, "rc", tuned["params"], **options)
     if not same_step(controller, tuned["controller"]):
