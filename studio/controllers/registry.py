@@ -52,6 +52,13 @@ RC_BASES = ("ff-pid", "pid", "imc", "imc2dof", "mimc", "fuzzy", "damped-pi")
 RC_BASE_KEY, RC_BASE_OPTIONS_KEY = "base", "base_options"
 #: relative tolerance of a recorded ``rc`` period against the problem's, dimensionless
 PERIOD_RTOL = 1e-9
+#: controllers whose loop is not analysed as one linear loop (gain and phase margins, S and T),
+#: and why: the tuner and the flow report the reason instead
+NO_LOOP_ANALYSIS = {
+    "rc": "a repetitive loop (a delay line of one period) crosses 0 dB at every harmonic and its "
+          "linearisation has a state per sample of the period: its stability is the small-gain "
+          "condition over every scenario (rc_stability, in the tuning's constraints)",
+}
 #: what ``studio codegen`` exports: the designable controllers and a wave table (``table``, from
 #: a file of :mod:`studio.controllers.table_file`)
 CODEGEN = DESIGNABLE + ("table",)

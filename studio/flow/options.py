@@ -6,7 +6,8 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
-from studio.controllers.registry import DESIGNABLE, TABLE_HOSTS, THESIS_CONTROLLERS
+from studio.controllers.registry import (DESIGNABLE, PERIODIC, RC_BASES, TABLE_HOSTS,
+                                         THESIS_CONTROLLERS)
 from studio.errors import StudioError
 from studio.limits import (MAX_FILTER_ORDER, MAX_ITERATIONS, MAX_PARTICLES, MAX_SAMPLES,
                            MAX_TRIALS)
@@ -77,6 +78,11 @@ class FlowOptions:
         The controller under the learned table: one of
         :data:`studio.controllers.registry.TABLE_HOSTS`; ``"ff"`` is the table alone (no
         feedback), any other must be among ``controllers`` (its tuned parameters are used).
+    rc_base : str or None
+        The tracking controller ``"rc"`` plugs into (one of
+        :data:`studio.controllers.registry.RC_BASES`, its default parameters for the problem);
+        None: the repetitive module's own (feedforward + a PI sized by the stage's resonance,
+        for lightly damped stages).
     """
 
     controllers: tuple = CONTROLLERS
@@ -99,6 +105,7 @@ class FlowOptions:
     design_model: str = "nominal"
     ilc_trials: int = 10
     ilc_base: str = "ff"
+    rc_base: str | None = None
 
     @property
     def tuned_controllers(self) -> tuple:
@@ -131,6 +138,12 @@ class FlowOptions:
         values.update({k: v for k, v in overrides.items() if v is not None})
         opts = cls(**values)
         opts.check()
+        periodic = [c for c in opts.controllers if c in PERIODIC]
+        if periodic and problem.reference_period_s() is None:
+            raise StudioError(f"{periodic} repeat the reference's period; the problem's "
+                              f"reference '{problem.reference.signal}' is not periodic: remove "
+                              "them or use a sine, triangle or rectified_sine reference",
+                              where=f"{problem.path}: flow.controllers")
         return opts
 
     def check(self) -> None:
@@ -138,7 +151,8 @@ class FlowOptions:
         unknown = [c for c in self.controllers if c not in DESIGNABLE and c != ILC]
         if unknown or not self.controllers:
             raise StudioError(f"controllers: unknown {unknown or 'none given'}; choose from "
-                              f"{list(CONTROLLERS)}, 'pid' or '{ILC}'")
+                              f"{list(DESIGNABLE)} or '{ILC}'")
+        self._check_rc()
         if self.learns and not self.tuned_controllers:
             raise StudioError(f"controllers: '{ILC}' needs at least one tuned controller beside "
                               "it (the comparison and the C export are of tuned controllers); "
@@ -183,6 +197,16 @@ class FlowOptions:
             value = getattr(self, name)
             if value is not None and not value > 0:
                 raise StudioError(f"{name} must be > 0 s, got {value}")
+
+    def _check_rc(self) -> None:
+        """``rc_base`` a base the repetitive controller takes; ``rc`` tuned on the worst case."""
+        if self.rc_base is not None and self.rc_base not in RC_BASES:
+            raise StudioError(f"rc_base: '{self.rc_base}' cannot carry the repetitive "
+                              f"controller; choose from {list(RC_BASES)}")
+        periodic = [c for c in self.controllers if c in PERIODIC]
+        if periodic and self.tune_objective != "worst":
+            raise StudioError(f"tune_objective: {periodic} are tuned for the worst scenario's "
+                              "last period; use 'worst', or leave rc out of controllers")
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)

@@ -192,7 +192,7 @@ def run_stages(problem, options: FlowOptions, runner: Runner, staging: Path) -> 
     tuned, keys = {}, {}
     for name in options.tuned_controllers:
         tuned[name], keys[name] = runner.run(
-            f"tune:{name}", {"problem": tune_problem, "controller": name, "options": tune_opts},
+            f"tune:{name}", tune_inputs(tune_problem, name, tune_opts, options),
             lambda ctx, name=name: stages.stage_tune(design, name, options, ctx))
     simulated = {}
     for name in options.tuned_controllers:
@@ -249,6 +249,15 @@ def run_stages(problem, options: FlowOptions, runner: Runner, staging: Path) -> 
         "codegen": codegen,
         **({"ilc": learned} if learned is not None else {}),
     }
+
+
+def tune_inputs(tune_problem: dict, name: str, tune_opts: dict, options: FlowOptions) -> dict:
+    """The inputs that key the tuning stage of controller ``name``: the design problem, the
+    tuning settings and, for ``rc``, its base (``rc_base``)."""
+    inputs = {"problem": tune_problem, "controller": name, "options": tune_opts}
+    if name == "rc":
+        inputs["rc_base"] = options.rc_base
+    return inputs
 
 
 def run_learning(design, options: FlowOptions, runner: Runner, tune_problem: dict, tuned: dict,

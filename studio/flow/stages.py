@@ -197,7 +197,8 @@ def stage_identify_pso(problem, options: FlowOptions, record_info: dict, staging
 
 
 def stage_tune(problem, name: str, options: FlowOptions, ctx: StageContext) -> dict:
-    """Stage 3: robust tuning of one controller over the problem's scenarios."""
+    """Stage 3: robust tuning of one controller over the problem's scenarios (``rc``: its own
+    grid search on the base ``options.rc_base``, :func:`studio.tune.repetitive.tune_repetitive`)."""
     from studio.tune.tuner import tune
 
     ctx.report(0, None, f"tune {name}: optimising")
@@ -208,6 +209,8 @@ def stage_tune(problem, name: str, options: FlowOptions, ctx: StageContext) -> d
         design = design_for(problem, name)
         if options.filter_order is not None and name in FILTER_ORDER:
             design = {"filter_order": options.filter_order}
+        if name == "rc":
+            design = {"base": options.rc_base}
         res = tune(problem, name, objective=options.tune_objective,
                    optimizer=options.tune_optimizer, max_iter=options.tune_max_iter,
                    horizon_s=options.tune_horizon_s, jit=options.jit, **design)
@@ -276,7 +279,7 @@ def stage_simulate(problem, name: str, tuned: dict, ctx: StageContext) -> dict:
     result.
     """
     from studio.controllers.analysis import loop_analysis
-    from studio.controllers.registry import build_controller
+    from studio.controllers.registry import NO_LOOP_ANALYSIS, build_controller
     from studio.errors import StudioError
     from studio.metrics import tracking_metrics
     from studio.simulate import simulate
@@ -324,9 +327,12 @@ def stage_simulate(problem, name: str, tuned: dict, ctx: StageContext) -> dict:
             design_metrics = {"available": False, "reason": str(exc)[:300]}
     ctx.report(2, 3, f"simulate {name}: loop analysis")
     try:
-        with np.errstate(divide="ignore", invalid="ignore"):
-            la = loop_analysis(ctrl, n_freq=300).to_dict()
-        la["available"] = True
+        if name in NO_LOOP_ANALYSIS:
+            la = {"available": False, "reason": NO_LOOP_ANALYSIS[name]}
+        else:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                la = loop_analysis(ctrl, n_freq=300).to_dict()
+            la["available"] = True
     except Exception as exc:  # a controller the linearisation cannot handle: say so, go on
         la = {"available": False, "reason": str(exc).splitlines()[0][:300] if str(exc) else
               type(exc).__name__}

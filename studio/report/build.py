@@ -394,6 +394,15 @@ def _comparison(doc, results):
                    "nominal and worst case, beside the thesis' Table 2 and Table 3."))
 
 
+def _memory_text(c: dict) -> str:
+    """The memory row of a module with a long state (``codegen.json`` ``memory``)."""
+    m = c["memory"]
+    return (f"{m['period_samples']} samples per period; {m['c_state_bytes']} bytes of state, "
+            f"{m['c_initial_state_bytes']} of const initial state, {m['c_step_stack_bytes']} of "
+            f"stack per step: {fmt(100 * m['c_c6713_l2_fraction'], 3)} % of the C6713's 256 KB "
+            f"L2, {fmt(100 * m['c_stm32f407_sram_fraction'], 3)} % of an STM32F407's 192 KB SRAM")
+
+
 def _codegen(doc, results):
     doc.add(Heading(2, "C code for the DSP"))
     doc.add(Paragraph("Each module is the controller's own CasADi step function exported as C "
@@ -440,6 +449,8 @@ def _codegen(doc, results):
             ("files", f"`{c['dir']}/`: {c['prefix']}.h, {c['prefix']}.c, main.c (host harness), "
                       "dsk6713_main.c (CCS skeleton), codegen.json"),
         ]
+        if c.get("memory"):
+            rows.append(("memory (a period of the reference in the state)", _memory_text(c)))
         if c.get("warnings"):
             rows.append(("export warnings", "; ".join(c["warnings"])[:300]))
         if c.get("skipped"):

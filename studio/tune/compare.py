@@ -15,6 +15,9 @@ THESIS_TABLE = {
     "imc2dof": ("two-DOF IMC (ff set-point)", 1.5e-7, 5.82e-8, None),
     "fuzzy": ("fuzzy (+ feedforward)", 1.3e-6, 5.82e-7, 4.67e-7),
 }
+#: labels of the controllers beyond the thesis' (which has no numbers for them)
+LABELS = {"pid": "PID", "damped-pi": "damped tracking (PI + damping filter)",
+          "rc": "repetitive control (on its base)"}
 DEFAULT_FILTER_ORDER = 2
 #: structural choices the comparison uses per controller (filter order and shape of the IMC
 #: family): the slow-pole filter removes the stage's 0.1 s pole from the disturbance response,
@@ -46,7 +49,8 @@ class Comparison:
     def rows(self) -> list[dict]:
         out = []
         for name, r in self.results.items():
-            label, t_pp, t_rms, t_var = THESIS_TABLE.get(name, (name, None, None, None))
+            label, t_pp, t_rms, t_var = THESIS_TABLE.get(
+                name, (LABELS.get(name, name), None, None, None))
             out.append({
                 "controller": name, "label": label, "options": r.options,
                 "pp_m": r.pp_m, "rms_m": r.rms_m,

@@ -23,12 +23,8 @@ import numpy as np
 
 from studio.errors import DesignError
 
-__all__ = ["RC_MARGINS_REASON", "rc_summary", "tune_repetitive"]
+__all__ = ["rc_summary", "require_periodic", "tune_repetitive"]
 
-#: why a repetitive loop reports no gain and phase margins
-RC_MARGINS_REASON = ("a repetitive loop (a delay line of one period) crosses 0 dB at every "
-                     "harmonic: its stability is the small-gain condition over every scenario "
-                     "(rc_stability), reported in constraints")
 #: the tuner's entries copied into ``extra["rc"]`` (when present)
 SUMMARY_KEYS = ("q_cutoff_Hz", "worst_last_period_rms_m", "nominal_last_period_rms_m",
                 "worst_rms_m", "nominal_rms_m")
@@ -152,7 +148,7 @@ def tune_repetitive(problem, *, base: str | None = None, base_options: dict | No
         tuned controller its recorded options do not rebuild.
     """
     from studio.controllers.rc_options import recorded_options, same_step
-    from studio.controllers.registry import build_controller
+    from studio.controllers.registry import NO_LOOP_ANALYSIS, build_controller
     from studio.controllers.repetitive import tune_rc
     from studio.progress import bar as progress_bar
     from studio.tune.executor import InProcessExecutor
@@ -188,7 +184,7 @@ def tune_repetitive(problem, *, base: str | None = None, base_options: dict | No
         mean_rms_m=float(np.mean(rms)), scenario_rms_m=list(rms), scenario_pp_m=list(ev["pp_m"]),
         u_min_V=ev["u_min_V"], u_max_V=ev["u_max_V"],
         saturation_fraction=ev["saturation_fraction"],
-        margins={"available": False, "reason": RC_MARGINS_REASON},
+        margins={"available": False, "reason": NO_LOOP_ANALYSIS["rc"]},
         constraints=_constraints(ev, stability), evaluations=n_cand,
         wall_s=time.perf_counter() - t0, converged=bool(stability.get("stable", False)),
         message=(f"grid over gain, lead and Q sections: {n_cand} stable candidates simulated, "

@@ -81,6 +81,10 @@ def _margins(problem, controller, memo: dict | None = None) -> dict:
     asked for by the margin check and again for the result)."""
     from studio.controllers.analysis import loop_analysis
 
+    from studio.controllers.registry import NO_LOOP_ANALYSIS
+
+    if controller.name in NO_LOOP_ANALYSIS:
+        return {"available": False, "reason": NO_LOOP_ANALYSIS[controller.name]}
     key = (controller.name, tuple(sorted((k, repr(v)) for k, v in controller.params.items())),
            repr(getattr(controller, "options", None)))
     if memo is not None and key in memo:
