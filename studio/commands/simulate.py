@@ -324,7 +324,7 @@ def add_parser(sub):
                    help="write t_s,u_V,x_m (true position; row 0 = initial state)")
     p.add_argument("--controller", default=None, metavar="NAME",
                    help="closed loop with this controller (ff, ff-pid, pid, imc, imc2dof, mimc, "
-                        "fuzzy); --out then writes t_s,r_m,x_m,y_m,u_V, and with --scenarios "
+                        "fuzzy, damped-pi, rc: a periodic reference); --out then writes t_s,r_m,x_m,y_m,u_V, and with --scenarios "
                         "--out is a directory: <index>.csv per scenario and scenarios.json")
     p.add_argument("--params", default=None, metavar="FILE",
                    help="tuned parameters (JSON from 'studio tune --out'); default: the "
