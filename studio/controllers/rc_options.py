@@ -73,8 +73,8 @@ def recorded_options(controller, tuned: dict | None = None) -> dict:
     DesignError
         An option value outside its declared domain, or a base that is not registered.
     """
-    domains = option_domains("rc")
     declared = getattr(type(controller), "option_domains", {})
+    domains = {**option_domains("rc"), **declared}
     out = {k: v for k, v in own_options(controller).items() if k in declared}
     for key in declared:
         if tuned and _as_plain(tuned.get(key)) is not None:

@@ -276,11 +276,9 @@ def check_rc_period(recorded_s, problem) -> None:
                           f"reference's period; the problem's reference "
                           f"'{problem.reference.signal}' is not periodic: use a sine, triangle "
                           "or rectified_sine reference")
-    try:
-        value = float(recorded_s)
-    except (TypeError, ValueError):
-        raise DesignError(f"rc: period_s must be a number of s, got {short_repr(recorded_s)}") \
-            from None
+    if isinstance(recorded_s, bool) or not isinstance(recorded_s, (int, float)):
+        raise DesignError(f"rc: period_s must be a number of s, got {short_repr(recorded_s)}")
+    value = float(recorded_s)
     if not math.isfinite(value) or abs(value - period) > PERIOD_RTOL * period:
         raise DesignError(f"rc: period_s = {short_repr(recorded_s)} s is not the problem's "
                           f"reference period {period!r} s (the controller learns one period); "
