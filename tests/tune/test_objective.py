@@ -69,3 +69,38 @@ def test_zero_lower_bound_is_optimised_in_log_scale():
     assert sc.to_params(sc.to_z({"ki": 0.0}))["ki"] == 0.0
     assert sc.to_params(sc.z_lower + 0.005)["ki"] == 0.0
     assert sc.to_params(sc.z_lower + 0.05)["ki"] == pytest.approx(10 ** 1.05)
+
+
+def test_a_negative_range_is_optimised_in_log_of_its_magnitude():
+    import casadi as ca
+
+    from studio.tune.objective import Scaling
+
+    s = Scaling.from_bounds({"k": (-1e6, -1e4), "t": (1e-3, 1.0), "c": (-1.0, 1.0)})
+    assert list(s.z_lower) == [4.0, -3.0, -1.0] and list(s.z_upper) == [6.0, 0.0, 1.0]
+    z = s.to_z({"k": -3e5, "t": 0.1, "c": 0.25})
+    assert z[0] == pytest.approx(np.log10(3e5)) and z[2] == 0.25
+    back = s.to_params(z)
+    assert back["k"] == pytest.approx(-3e5, rel=1e-14) and back["c"] == 0.25
+    zz = ca.MX.sym("z", 3)
+    sym = ca.Function("f", [zz], [ca.vertcat(*s.symbolic(zz))])
+    assert np.allclose(np.array(sym(z)).ravel(), [back["k"], back["t"], back["c"]], rtol=1e-14)
+
+
+def test_the_chain_rule_of_a_negative_range_matches_a_difference():
+    from types import SimpleNamespace
+
+    from studio.tune.objective import Scaling
+
+    s = Scaling.from_bounds({"k": (-1e6, -1e4), "t": (1e-3, 1.0)})
+    ctrl = SimpleNamespace(param_names=["k", "t"], param_vector=lambda: np.array([-1e5, 0.1]))
+    obj = SimpleNamespace(controller=ctrl, scaling=s)
+    z = s.to_z({"k": -3e5, "t": 0.1})
+    _, d = TuningObjective._pc_and_dpc(obj, z)
+    h = 1e-7
+    for i in range(2):
+        dz = np.zeros(2)
+        dz[i] = h
+        fd = (TuningObjective._pc_and_dpc(obj, z + dz)[0] - TuningObjective._pc_and_dpc(
+            obj, z - dz)[0]) / (2 * h)
+        assert fd[i] == pytest.approx(d[i, i], rel=1e-6)
