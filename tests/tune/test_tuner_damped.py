@@ -39,8 +39,8 @@ def test_the_damping_loop_is_checked_by_its_modulus_margin(scan):
     assert m["phase_margin_deg"] < -90
     la = loop_analysis(ctrl)
     # at that crossover L is far from -1: |1 + L| is about 2
-    i = int(np.argmin(np.abs(la.f_Hz - m["f_gain_crossover_Hz"])))
-    assert abs(la.L[i]) == pytest.approx(1.0, abs=0.05) and abs(1 + la.L[i]) > 1.5
+    at = loop_analysis(ctrl, f_Hz=[m["f_gain_crossover_Hz"]]).L[0]
+    assert abs(at) == pytest.approx(1.0, rel=1e-6) and abs(1 + at) > 1.5
     assert m["stability_margin"] == pytest.approx(float(np.min(np.abs(1 + la.L))), rel=1e-12)
     assert margins_ok(m) == (m["stability_margin"] >= MIN_STABILITY_MARGIN)
 
