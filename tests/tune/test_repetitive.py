@@ -162,3 +162,21 @@ def test_cli_simulate_and_scenario_runs_from_the_file(capsys, problems, tuned):
     # the scenario files hold the tuned controller's runs: their RMS is the tuner's
     assert doc["worst_rms_m"] == pytest.approx(tuned["result"].worst_rms_m, rel=1e-12)
     assert summary["rms_m"] == pytest.approx(tuned["result"].rms_m, rel=1e-12)
+
+
+def test_compare_loads_the_file_and_reevaluates_it(problems, tuned):
+    from studio.tune.compare import compare
+
+    pdir = problems["tmp"] / "pdir"
+    pdir.mkdir(exist_ok=True)
+    (pdir / "rc.json").write_text(tuned["file"].read_text())
+    comp = compare(problems["tiny"], ["rc"], params_dir=pdir)
+    row = comp.rows()[0]
+    assert row["controller"] == "rc" and row["options"]["base"] == BASE
+    assert row["worst_rms_m"] == tuned["result"].worst_rms_m
+    assert comp.results["rc"].margins["available"] is False
+
+
+def test_cli_compare_accepts_rc_and_damped_pi_and_names_the_choices(capsys):
+    code, _, err = _cli(capsys, "compare", "-p", str(TINY), "--controllers", "ff,lqr")
+    assert code == 2 and "'damped-pi', 'rc'" in err and err.count("\n") == 1
