@@ -58,8 +58,8 @@ def recorded_options(controller, tuned: dict | None = None) -> dict:
         The tuned controller.
     tuned : dict, optional
         What the tuner returned (:func:`~studio.controllers.repetitive.tune_rc`); its entries
-        named like a declared option (``lead_samples``, ``q_sections``, ...) take precedence.
-        Other keys are ignored, so the tuner may return more.
+        named like a declared option (``lead_samples``, ``q_sections``, ...) fill in what the
+        object does not expose.  Other keys are ignored, so the tuner may return more.
 
     Returns
     -------
@@ -77,7 +77,9 @@ def recorded_options(controller, tuned: dict | None = None) -> dict:
     domains = {**option_domains("rc"), **declared}
     out = {k: v for k, v in own_options(controller).items() if k in declared}
     for key in declared:
-        if tuned and _as_plain(tuned.get(key)) is not None:
+        # the object is the truth; the tuner's dict may report a same-named figure that is not
+        # the option (its q_cutoff_Hz is the filter's half-power frequency, say)
+        if key not in out and tuned and _as_plain(tuned.get(key)) is not None:
             out[key] = _as_plain(tuned[key])
     base = getattr(controller, "base", None)
     if base is not None:

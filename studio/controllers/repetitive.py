@@ -255,7 +255,8 @@ class RepetitiveController(Controller):
                                 else lead_samples)
         self.q_sections = int((1 if q_filter == "binomial" else DEFAULT_SINC_SECTIONS)
                               if q_sections is None else q_sections)
-        self.learning_half_width = int(learning_taps)
+        self.learning_half_width = self.learning_taps = int(learning_taps)
+        self.max_delay_samples = int(max_delay_samples)
         if self.q_sections < 0 or self.learning_half_width < 0:
             raise DesignError("rc: q_sections and learning_taps must be >= 0")
         if learning == "lead" and self.lead_samples < 0:

@@ -26,7 +26,7 @@ from studio.tune.repetitive import tune_repetitive
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = ROOT / "problems" / "tiny.toml"
-GRID = {"gains": (0.9,), "leads": (6,), "sections": (4,), "n_simulate": 1}
+GRID = {"gains": (0.9,), "sections": (8,), "cutoffs": (0.5,), "n_simulate": 1}
 BASE = "imc"
 
 
@@ -62,13 +62,18 @@ def test_the_file_records_the_structure_and_the_base(tuned):
     doc = json.loads(tuned["file"].read_text())
     assert doc["controller"] == "rc"
     opts = doc["options"]
-    assert opts["lead_samples"] == 6 and opts["q_sections"] == 4
+    assert opts["q_sections"] == 8 and opts["q_filter"] == "sinc"
+    assert opts["learning"] == "inverse" and opts["inject"] == "reference"
     assert opts["period_s"] == 0.25 and opts["base"] == BASE
     assert opts["base_options"]["filter_order"] == 2
-    assert set(doc["params"]) == {"rc_gain", "rc_q_a", "lambda_s"}
+    # the Q filter's design cutoff, not the half-power frequency the tuner also reports
+    rebuilt = build_controller(load_problem(TINY), "rc", doc["params"], **opts)
+    assert opts["q_cutoff_Hz"] == rebuilt.q_cutoff_Hz
+    assert rebuilt.q_cutoff_Hz != tuned["result"].extra["rc"].get("q_cutoff_Hz")
+    assert set(doc["params"]) == {"rc_gain", "lambda_s"}
     assert doc["result"]["optimizer"] == "grid"
     mem = doc["result"]["extra"]["rc"]["memory"]
-    assert mem["period_samples"] == 500 and mem["delay_line_floats"] == 504
+    assert mem["period_samples"] == 500 and mem["delay_line_floats"] == rebuilt.delay_length
 
 
 def test_the_file_rebuilds_the_tuned_controller_bit_for_bit(problems, tuned):
@@ -115,9 +120,10 @@ def test_an_aperiodic_reference_is_refused_before_tuning(problems):
         tune_repetitive(problems["stair"], base=BASE, grid=GRID)
 
 
-def test_the_default_base_on_an_overdamped_stage_names_the_fix(problems):
+def test_a_base_that_does_not_stabilise_the_stage_names_the_fix(problems):
+    # ff-pid's default gains are another stage's: its loop is unstable on tiny.toml
     with pytest.raises(DesignError, match=r"does not stabilise .*--base"):
-        tune_repetitive(problems["tiny"], grid=GRID)
+        tune_repetitive(problems["tiny"], base="ff-pid", grid=GRID)
 
 
 def test_the_mean_objective_is_refused(problems):
@@ -158,7 +164,7 @@ def test_cli_simulate_and_scenario_runs_from_the_file(capsys, problems, tuned):
     assert code == 0
     summary = json.loads(out)
     doc = json.loads((out_dir / "scenarios.json").read_text())
-    assert doc["options"]["base"] == BASE and doc["options"]["lead_samples"] == 6
+    assert doc["options"]["base"] == BASE and doc["options"]["q_sections"] == 8
     # the scenario files hold the tuned controller's runs: their RMS is the tuner's
     assert doc["worst_rms_m"] == pytest.approx(tuned["result"].worst_rms_m, rel=1e-12)
     assert summary["rms_m"] == pytest.approx(tuned["result"].rms_m, rel=1e-12)
