@@ -257,6 +257,7 @@ def _controllers(doc, results, series):
             ("tuning", f"{tune['optimizer']}, {tune['objective']} case, {tune['evaluations']} "
                        f"evaluations, {fmt(tune['wall_s'], 3)} s: {tune['message'][:120]}"),
         ]
+        rows += _last_period_rows(results, c, series)
         if la.get("available"):
             rows.append(("loop (linearised)",
                          f"{'stable' if la['stable'] else 'not strictly stable'} (largest "
@@ -281,6 +282,48 @@ def _controllers(doc, results, series):
             doc.add(Figure(f"{name}_sensitivity", F.sensitivity(
                 la["f_Hz"], la["S_mag"], la["T_mag"], f"{name}: |S| and |T|"),
                 f"{name}: sensitivity and complementary sensitivity of the linearised loop."))
+
+
+def _period_samples(results) -> int | None:
+    """Samples in one reference period (None: aperiodic, or a period not a whole number of
+    samples, or a horizon shorter than two periods)."""
+    from studio.signals import period_s
+
+    spec = results["problem"]["spec"]
+    ref = spec["reference"]
+    period = period_s(ref["signal"], **ref["options"])
+    if period is None:
+        return None
+    n = round(period / spec["Ts_s"])
+    if n < 1 or abs(n * spec["Ts_s"] - period) > 1e-9 * period:
+        return None
+    return n if 2 * n <= results["problem"]["derived"]["n_samples"] else None
+
+
+def _last_period_rows(results, c, series) -> list:
+    """For a periodic reference: the RMS error over the horizon's last period, from the
+    nominal and worst-scenario series (a learning loop's figure once it has learned), and for
+    ``rc`` the tuner's steady state on the extended reference."""
+    import numpy as np
+
+    n = _period_samples(results)
+    if n is None:
+        return []
+    last = []
+    for key in ("nominal", "worst"):
+        ts = series[c["timeseries"][key]]
+        e = (np.asarray(ts["r_m"]) - np.asarray(ts["x_m"]))[-n:]
+        last.append(float(np.sqrt(np.mean(e ** 2))))
+    rows = [("RMS error over the last period, nominal / worst scenario",
+             f"{_nm(last[0])} / {_nm(last[1])} nm (the last {n} samples of the two series)")]
+    rc = (c["tune"].get("extra") or {}).get("rc") or {}
+    if rc.get("steady_periods"):
+        rows.append(("steady state (tuning)",
+                     f"worst / nominal over the scenarios {_nm(rc['worst_last_period_rms_m'])} / "
+                     f"{_nm(rc['nominal_last_period_rms_m'])} nm in the last of "
+                     f"{rc['steady_periods']} periods of the reference extended until "
+                     f"{'settled' if rc.get('steady_settled') else 'the cap (not settled)'}"))
+    return rows
 
 
 def _learning(doc, results, series):

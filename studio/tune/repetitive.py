@@ -27,7 +27,8 @@ __all__ = ["rc_summary", "require_periodic", "tune_repetitive"]
 
 #: the tuner's entries copied into ``extra["rc"]`` (when present)
 SUMMARY_KEYS = ("q_cutoff_Hz", "worst_last_period_rms_m", "nominal_last_period_rms_m",
-                "worst_rms_m", "nominal_rms_m")
+                "worst_rms_m", "nominal_rms_m", "steady_periods", "steady_settled",
+                "per_period_worst_rms_m")
 
 
 def require_periodic(problem) -> float:
