@@ -19,7 +19,10 @@ def add_parser(sub):
                    help="use --params-dir files tuned for another problem (or for an edited "
                         "problem file): refused by default")
     p.add_argument("--controllers", default=None,
-                   help="comma-separated subset (default ff,ff-pid,imc,imc2dof,mimc,fuzzy)")
+                   help="comma-separated subset (default ff,ff-pid,imc,imc2dof,mimc,fuzzy); also "
+                        "pid, damped-pi, rc, and the voltage tables ilc (learned over "
+                        "[flow] ilc_trials trials on [flow] ilc_base) and optimal-ff (the "
+                        "nominal optimum played open loop)")
     p.add_argument("--optimizer", choices=["gradient", "pso"], default="gradient")
     add_json(p)
     p.set_defaults(func=run)
@@ -30,14 +33,19 @@ def run(args) -> int:
     from studio.errors import StudioError
     from studio.controllers.registry import DESIGNABLE
     from studio.tune.compare import compare, format_tables
+    from studio.tune.compare_tables import TABLE_ROWS
 
     problem = load(args)
     names = None
     if args.controllers:
         names = [n.strip() for n in args.controllers.split(",") if n.strip()]
-        bad = [n for n in names if n not in DESIGNABLE]
+        known = list(DESIGNABLE) + list(TABLE_ROWS)
+        bad = [n for n in names if n not in known]
         if bad:
-            raise StudioError(f"--controllers: unknown {bad}; choose from {list(DESIGNABLE)}")
+            raise StudioError(f"--controllers: unknown {bad}; choose from {known}")
+        if "ilc" in names and problem.reference_period_s() is None:
+            raise StudioError("--controllers: ilc learns a periodic scan; this problem's "
+                              "reference is not periodic", where="--controllers")
 
     def progress(name, i, n):
         if not args.json:

@@ -223,7 +223,8 @@ def margins(L, f_Hz) -> dict:
             gm, f_pc = -1.0 / v.real, fc
 
     pm, f_gc = math.inf, math.nan
-    lm = np.log(np.abs(Lf))
+    with np.errstate(divide="ignore"):  # a loop without feedback: |L| = 0, log -inf
+        lm = np.log(np.abs(Lf))
     for k in np.nonzero(np.sign(lm[:-1]) * np.sign(lm[1:]) < 0)[0]:
         fc = _refine(lambda x: math.log(abs(ev(x))), f[k], f[k + 1])
         ph = math.degrees(np.angle(-ev(fc)))

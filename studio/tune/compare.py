@@ -17,7 +17,8 @@ THESIS_TABLE = {
 }
 #: labels of the controllers beyond the thesis' (which has no numbers for them)
 LABELS = {"pid": "PID", "damped-pi": "damped tracking (PI + damping filter)",
-          "rc": "repetitive control (on its base)"}
+          "rc": "repetitive control (on its base)", "ilc": "ILC table (last trial)",
+          "optimal-ff": "optimal ff (nominal)"}
 DEFAULT_FILTER_ORDER = 2
 #: structural choices the comparison uses per controller (filter order and shape of the IMC
 #: family): the slow-pole filter removes the stage's 0.1 s pole from the disturbance response,
@@ -78,12 +79,16 @@ def compare(problem, controllers=None, params_dir=None, optimizer="gradient", ob
     problem only with ``any_problem``).
 
     ``progress(name, i, n)`` is called before each controller.  The IMC family uses the
-    structural choices of :data:`DESIGNS` unless ``filter_order`` is given.
+    structural choices of :data:`DESIGNS` unless ``filter_order`` is given.  ``"ilc"`` and
+    ``"optimal-ff"`` (:data:`studio.tune.compare_tables.TABLE_ROWS`) are voltage tables,
+    learned or optimised every time (:mod:`studio.tune.compare_tables`); ``ilc`` on a feedback
+    base ([flow] ilc_base) needs that controller compared before it.
     """
     from pathlib import Path
 
     from studio.tune.params_file import load_params
     from studio.controllers.registry import build_controller
+    from studio.tune.compare_tables import TABLE_ROWS, learned_result, optimal_ff_result
     from studio.tune.tuner import evaluate, tune, TuneResult, _margins
     import numpy as np
 
@@ -97,7 +102,10 @@ def compare(problem, controllers=None, params_dir=None, optimizer="gradient", ob
         if filter_order is not None and name in DESIGNS:
             design = {"filter_order": filter_order}
         path = Path(params_dir) / f"{name}.json" if params_dir else None
-        if path is not None and path.is_file():
+        if name in TABLE_ROWS:
+            comp.results[name] = (learned_result(problem, comp.results) if name == "ilc"
+                                  else optimal_ff_result(problem))
+        elif path is not None and path.is_file():
             doc = load_params(path, name, problem, any_problem)
             ctrl = build_controller(problem, name, doc["params"], **doc["options"])
             ev = evaluate(problem, ctrl, problem.scenarios(), executor)

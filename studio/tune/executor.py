@@ -36,6 +36,13 @@ def _metrics_chunk(problem, controller_spec, scenarios: list[dict], table_V=None
     else:
         res = simulate(problem, controller, scenarios=scenarios, quantize="exact",
                        table_V=table_V, states=False)
+    return run_metrics(problem, res)
+
+
+def run_metrics(problem, res) -> dict:
+    """The evaluation's metrics of a simulated run ``res`` (every scenario, scenario 0 nominal):
+    ``rms_m`` and ``pp_m`` of ``r - x`` per scenario (m), ``u_min_V``, ``u_max_V`` and the
+    nominal ``saturation_fraction`` (samples within a DAC step of a voltage limit)."""
     e = res.r_m[None, :] - res.x_m
     io = IOChain.from_problem(problem)
     u = res.u_V
