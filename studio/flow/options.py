@@ -12,7 +12,7 @@ from studio.errors import StudioError
 from studio.limits import (MAX_FILTER_ORDER, MAX_ITERATIONS, MAX_PARTICLES, MAX_SAMPLES,
                            MAX_TRIALS)
 
-__all__ = ["CONTROLLERS", "ILC", "FlowOptions"]
+__all__ = ["CONTROLLERS", "ILC", "OPTIMAL_FF", "FlowOptions"]
 
 
 #: the controllers of the thesis, in the order of its Table 2
@@ -21,6 +21,11 @@ CONTROLLERS = THESIS_CONTROLLERS
 #: the name of the learning "controller" in ``[flow] controllers``: not tuned, but learned over
 #: trials (:func:`studio.learning.ilc.run_ilc`) on a table host, stage ``learn:ilc``
 ILC = "ilc"
+#: the optimal feedforward in ``[flow] controllers``: not tuned, but optimised over the known
+#: trajectory (:func:`studio.tune.optimal_ff.optimal_feedforward`), stage ``optimize:optimal-ff``
+OPTIMAL_FF = "optimal-ff"
+#: the names in ``[flow] controllers`` that are voltage tables, not tuned controllers
+TABLES = (ILC, OPTIMAL_FF)
 
 
 @dataclass(frozen=True)
@@ -31,7 +36,9 @@ class FlowOptions:
     ----------
     controllers : tuple of str
         Controllers to tune and compare; ``"ilc"`` (:data:`ILC`) adds iterative learning of a
-        voltage table over trials (stage ``learn:ilc``), not tuned and not in the comparison.
+        voltage table over trials (stage ``learn:ilc``), ``"optimal-ff"`` (:data:`OPTIMAL_FF`)
+        the nominal optimal feedforward played open loop (stage ``optimize:optimal-ff``):
+        neither is tuned nor in the controllers' comparison.
     filter_order : int or None
         IMC-family filter order (>= 2, the plant's relative degree); None: the comparison's
         designs (:data:`studio.tune.compare.DESIGNS`: slow-pole filters of order 3 for imc and
@@ -110,13 +117,18 @@ class FlowOptions:
     @property
     def tuned_controllers(self) -> tuple:
         """The controllers that are tuned, simulated and compared: ``controllers`` without
-        :data:`ILC`."""
-        return tuple(c for c in self.controllers if c != ILC)
+        the voltage tables :data:`ILC` and :data:`OPTIMAL_FF`."""
+        return tuple(c for c in self.controllers if c not in TABLES)
 
     @property
     def learns(self) -> bool:
         """Whether ``controllers`` names :data:`ILC`."""
         return ILC in self.controllers
+
+    @property
+    def optimizes(self) -> bool:
+        """Whether ``controllers`` names :data:`OPTIMAL_FF`."""
+        return OPTIMAL_FF in self.controllers
 
     @classmethod
     def from_problem(cls, problem, **overrides) -> "FlowOptions":
@@ -148,15 +160,16 @@ class FlowOptions:
 
     def check(self) -> None:
         """Refuse settings no stage can use (one-line :class:`StudioError`)."""
-        unknown = [c for c in self.controllers if c not in DESIGNABLE and c != ILC]
+        unknown = [c for c in self.controllers if c not in DESIGNABLE and c not in TABLES]
         if unknown or not self.controllers:
             raise StudioError(f"controllers: unknown {unknown or 'none given'}; choose from "
-                              f"{list(DESIGNABLE)} or '{ILC}'")
+                              f"{list(DESIGNABLE)}, '{ILC}' or '{OPTIMAL_FF}'")
         self._check_rc()
-        if self.learns and not self.tuned_controllers:
-            raise StudioError(f"controllers: '{ILC}' needs at least one tuned controller beside "
-                              "it (the comparison and the C export are of tuned controllers); "
-                              "add 'ff', say")
+        tables = [c for c in TABLES if c in self.controllers]
+        if tables and not self.tuned_controllers:
+            raise StudioError(f"controllers: {tables} need at least one tuned controller beside "
+                              "them (the comparison and the C export are of tuned "
+                              "controllers); add 'ff', say")
         if self.ilc_base not in TABLE_HOSTS:
             raise StudioError(f"ilc_base: '{self.ilc_base}' has no set-point path for a table; "
                               f"choose from {list(TABLE_HOSTS)}")

@@ -16,6 +16,10 @@ the machine that made it (paths are relative to the report or to the repository)
                                 with "ilc" in [flow] controllers: the last learning trial and
                                 the learned tables (:mod:`studio.flow.learning`; results.json
                                 ``ilc``)
+    timeseries/optimal-ff.parquet, timeseries/optimal-ff_worst.parquet, optimal-ff/table.json
+                                with "optimal-ff" in [flow] controllers: the nominal optimal
+                                feedforward played open loop, and its table
+                                (:mod:`studio.flow.optimal`; results.json ``optimal_ff``)
 
 Every series is zstd-compressed Parquet (:func:`studio.outputs.write_parquet`) and its columns are
 hashed in ``manifest.json`` (``hash.timeseries``), as are ``results.json`` and each of its
@@ -87,6 +91,10 @@ def write_report(problem, options, results, runner, staging: Path, cache, t_star
     learned = results.get("ilc")
     if learned is not None:
         for rel in (*learned["timeseries"].values(), learned["tables"]):
+            series[rel] = read_parquet(staging / rel)
+    optimal = results.get("optimal_ff")
+    if optimal is not None:
+        for rel in optimal["timeseries"].values():
             series[rel] = read_parquet(staging / rel)
     records = {}
     for part in ("train", "validation"):

@@ -25,6 +25,7 @@ FORMAT = "piezo-studio/flow-results/1"
 
 #: the stage of ``"ilc"`` in ``[flow] controllers`` (:mod:`studio.flow.learning`)
 LEARN_STAGE = "learn:ilc"
+OPTIMIZE_STAGE = "optimize:optimal-ff"
 
 
 @dataclass
@@ -64,6 +65,8 @@ def planned_stages(problem, options: FlowOptions) -> list[str]:
     names += [f"simulate:{c}" for c in options.tuned_controllers]
     if options.learns:
         names.append(LEARN_STAGE)
+    if options.optimizes:
+        names.append(OPTIMIZE_STAGE)
     names += ["codegen-best"]
     if DSP_CONTROLLER in options.tuned_controllers:
         names.append("codegen-dsp")
@@ -72,7 +75,7 @@ def planned_stages(problem, options: FlowOptions) -> list[str]:
 
 #: the files and directories of a report (see :mod:`studio.flow.report`)
 _REPORT_FILES = ("REPORT.md", "report.html", "results.json", "manifest.json")
-_REPORT_DIRS = ("figures", "timeseries", "identification", "c", "ilc")
+_REPORT_DIRS = ("figures", "timeseries", "identification", "c", "ilc", "optimal-ff")
 
 
 def legacy_owned(directory: Path):
@@ -203,6 +206,14 @@ def run_stages(problem, options: FlowOptions, runner: Runner, staging: Path) -> 
     learned = None
     if options.learns:
         learned = run_learning(design, options, runner, tune_problem, tuned, keys)
+    optimal = None
+    if options.optimizes:
+        from studio.flow.optimal import stage_optimal_ff
+
+        # "." : the stage writes timeseries/ and optimal-ff/ itself
+        optimal, _ = runner.run(OPTIMIZE_STAGE, {"problem": tune_problem},
+                                lambda ctx: stage_optimal_ff(design, options, ctx),
+                                files_to=".", total=2)
 
     best = best_controller(tuned)
     cg_opts = {k: getattr(options, k) for k in ("codegen_precision", "codegen_steps",
@@ -248,6 +259,7 @@ def run_stages(problem, options: FlowOptions, runner: Runner, staging: Path) -> 
         "best": best,
         "codegen": codegen,
         **({"ilc": learned} if learned is not None else {}),
+        **({"optimal_ff": optimal} if optimal is not None else {}),
     }
 
 

@@ -62,6 +62,8 @@ def build_document(problem, options, results: dict, series: dict) -> Document:
     _controllers(doc, results, series)
     if results.get("ilc") is not None:
         _learning(doc, results, series)
+    if results.get("optimal_ff") is not None:
+        _optimal_ff(doc, results, series)
     _comparison(doc, results)
     _codegen(doc, results)
     _reproduce(doc, problem, options)
@@ -91,6 +93,10 @@ def _summary(doc, problem, results):
                         f"{_nm(ilc['worst_rms_m'])} nm (before learning: "
                         f"{_nm(ilc['first_trial']['nominal_rms_m'])} and "
                         f"{_nm(ilc['first_trial']['worst_rms_m'])} nm)")
+    opt = results.get("optimal_ff")
+    if opt is not None:
+        items.insert(2, f"optimal feedforward (the nominal optimum played open loop): nominal "
+                        f"RMS {_nm(opt['nominal_rms_m'])} nm, worst {_nm(opt['worst_rms_m'])} nm")
     doc.add(Bullets(tuple(items)))
 
 
@@ -375,6 +381,40 @@ def _learning(doc, results, series):
                                              "Learned voltage table, nominal scenario"),
                    f"The nominal scenario's learned table (`{ilc['tables']}`, column `v0_V`) "
                    f"and the reference (`{ilc['timeseries']['nominal']}`)."))
+
+
+def _optimal_ff(doc, results, series):
+    """The optimal feedforward (``results.json`` ``optimal_ff``, :mod:`studio.flow.optimal`)."""
+    o = results["optimal_ff"]
+    sv = o["solver"]
+    doc.add(Heading(2, "Optimal feedforward"))
+    doc.add(Paragraph(
+        "The commanded voltage of every sample that minimises the RMS tracking error of the "
+        "known reference on the design model (nominal scenario), within the DAC's and the "
+        f"amplifier's limits and with the computation delay: IPOPT {sv['status']} after "
+        f"{sv['iterations']} iterations ({sv['evaluations']} simulations, {sv['hessian']} "
+        f"Hessian, {fmt(sv['wall_s'], 3)} s), predicted {_nm(sv['predicted_rms_m'])} nm RMS "
+        f"from {_nm(sv['start_rms_m'])} nm at its start (the clipped inverse feedforward).  "
+        f"Played open loop on the truth in every scenario with exact quantisers and sensor "
+        f"noise: series `{o['timeseries']['nominal']}` and `{o['timeseries']['worst']}`, the "
+        f"table as a wave-table file for `studio codegen table --table`: `{o['table_file']}`."))
+    w = o["worst_scenario"]
+    over = ", ".join(f"{_label(k)} = {fmt(v, 6)}" for k, v in w["overrides"].items())
+    rows = tuple((str(i) + (" (nominal)" if i == 0 else ""), _nm(r), _nm(pp))
+                 for i, (r, pp) in enumerate(zip(o["scenario_rms_m"], o["scenario_pp_m"])))
+    doc.add(Table(("scenario", "RMS (nm)", "p-p (nm)"), rows, align=("l", "r", "r"),
+                  caption=f"The nominal optimum in every scenario (worst: {w['index']}, "
+                          f"{over or 'nominal'}; voltage range [{fmt(o['u_min_V'], 4)}, "
+                          f"{fmt(o['u_max_V'], 4)}] V)"))
+    ts = series[o["timeseries"]["nominal"]]
+    doc.add(Figure("optimal-ff_table", F.wave_table(ts["t_s"], ts["u_V"], ts["r_m"],
+                                                    "Optimal feedforward, nominal scenario"),
+                   f"The voltage applied at the actuator (`{o['timeseries']['nominal']}`, "
+                   "column `u_V`: the table delayed by the computation delay) and the "
+                   "reference."))
+    doc.add(Figure("optimal-ff_error", F.tracking_error(ts["t_s"], ts["r_m"] - ts["x_m"],
+                                                        "optimal-ff: tracking error"),
+                   "optimal-ff: tracking error r - x (true position), nominal scenario."))
 
 
 def _accuracy_text(c):

@@ -159,7 +159,7 @@ def test_check_agrees_with_the_report(runs):
 
 
 def test_ilc_settings_are_checked(tmp_path):
-    with pytest.raises(StudioError, match="needs at least one tuned controller"):
+    with pytest.raises(StudioError, match="at least one tuned controller"):
         FlowOptions(controllers=("ilc",)).check()
     with pytest.raises(StudioError, match="ilc_base 'imc'.*add it to controllers"):
         FlowOptions(controllers=("ff", "ilc"), ilc_base="imc").check()

@@ -42,7 +42,7 @@ def test_rc_and_damped_pi_are_accepted(tmp_path):
     ('controllers = ["rc"]\nrc_base = "ff"\n', None, "rc_base: 'ff' cannot carry"),
     ('controllers = ["rc"]\ntune_objective = "mean"\n', None, "tune_objective: ['rc']"),
     ('controllers = ["lqr"]\n', None, "choose from ['ff', 'ff-pid', 'imc', 'imc2dof', 'mimc', "
-                                      "'fuzzy', 'pid', 'damped-pi', 'rc'] or 'ilc'"),
+                                      "'fuzzy', 'pid', 'damped-pi', 'rc'], 'ilc' or 'optimal-ff'"),
 ])
 def test_refusals_are_one_line(tmp_path, flow, reference, fragment):
     with pytest.raises(StudioError) as exc:
