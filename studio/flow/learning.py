@@ -63,11 +63,14 @@ def stage_learn_ilc(problem, options: FlowOptions, base_tuned: dict | None,
         ``worst_rms_m`` (after the last trial, m), ``worst_scenario`` (index, overrides,
         metrics), ``metrics`` (nominal, last trial), ``design`` (gain, Q cutoff as a fraction of
         Nyquist and in Hz, ``rho_rel``, ``shift`` in samples, ``contraction`` and
-        ``predicted_rms_m`` per scenario), ``seeds`` (sensor noise of every trial), the files.
+        ``predicted_rms_m`` per scenario), ``seeds`` (sensor noise of every trial), the files;
+        ``reachable_rms_m_per_trial`` / ``reachable_worst_rms_m`` (m): the same RMS from sample
+        ``reachable_from_sample`` (the shift) on, the samples a command can reach, and
+        ``causal_floor_rms_m``, what the samples before it alone give over the horizon.
     """
     from studio.controllers.table_file import table_document, table_text
     from studio.errors import StudioError
-    from studio.learning.ilc import run_ilc
+    from studio.learning.ilc import causal_floor_rms_m, run_ilc
     from studio.metrics import tracking_metrics
 
     base = options.ilc_base
@@ -129,6 +132,10 @@ def stage_learn_ilc(problem, options: FlowOptions, base_tuned: dict | None,
             "first_trial": {"nominal_rms_m": float(res.rms_m[0, 0]),
                             "worst_rms_m": float(np.max(res.rms_m[0]))},
             "nominal_rms_m": float(res.rms_m[-1, 0]), "worst_rms_m": res.worst_rms_m,
+            "reachable_from_sample": int(res.design.shift),
+            "reachable_rms_m_per_trial": res.reachable_rms_m.tolist(),
+            "reachable_worst_rms_m": float(np.max(res.reachable_rms_m[-1])),
+            "causal_floor_rms_m": causal_floor_rms_m(last.r_m, res.design.shift),
             "metrics": metrics_of(0),
             "worst_scenario": {"index": index, "overrides": scenarios[index],
                                "metrics": metrics_of(index)},

@@ -36,6 +36,7 @@ from studio.learning.lifted import lifted_jacobian, relative_delay
 
 __all__ = ["ILCDesign", "ILCResult", "design_ilc", "run_ilc", "q_filter_matrix",
            "learning_filter", "learning_operators", "design_jacobian", "MAX_ILC_SAMPLES",
+           "rms_from_sample_m", "causal_floor_rms_m",
            "GAINS", "Q_CUTOFFS", "RHOS"]
 
 #: the longest trial the lifted design handles (dense N x N matrices: 5000 samples, 200 MB each)
@@ -161,6 +162,13 @@ class ILCResult:
     dv_V : numpy.ndarray, shape (S, N - shift), optional
         Each scenario's learned correction after the last update, V: ``tables_V[:, :N - shift]
         = start_V[:, :N - shift] + dv_V``, the rest holding sample ``N - shift - 1``.
+    reachable_rms_m : numpy.ndarray, shape (trials + 1, S), optional
+        RMS of ``x - r`` over the samples a command can reach, ``shift`` to ``N - 1``, after
+        every trial, m.  The first ``shift`` samples (the loop's relative delay: computation
+        delay and hold) keep ``x = 0`` whatever the table is, so on a reference that leaves 0
+        at speed they set a floor under the whole-horizon RMS that no input can lower
+        (:func:`causal_floor_rms_m`); this is the error learning acts on, the usual
+        trial-domain definition of lifted ILC (the error shifted by the relative degree).
     """
 
     controller: str
@@ -174,6 +182,7 @@ class ILCResult:
     wall_s: float = 0.0
     start_V: np.ndarray | None = None
     dv_V: np.ndarray | None = None
+    reachable_rms_m: np.ndarray | None = None
 
     @property
     def worst_rms_m(self) -> float:
@@ -181,11 +190,29 @@ class ILCResult:
         return float(np.max(self.rms_m[-1]))
 
     def to_dict(self) -> dict:
-        return {"controller": self.controller, "start": self.start,
-                "design": self.design.to_dict(), "trials": int(self.rms_m.shape[0] - 1),
-                "rms_m_per_trial": self.rms_m.tolist(), "worst_rms_m": self.worst_rms_m,
-                "nominal_rms_m": float(self.rms_m[-1, 0]), "seeds": list(self.seeds),
-                "scenarios": list(self.scenarios), "wall_s": self.wall_s}
+        out = {"controller": self.controller, "start": self.start,
+               "design": self.design.to_dict(), "trials": int(self.rms_m.shape[0] - 1),
+               "rms_m_per_trial": self.rms_m.tolist(), "worst_rms_m": self.worst_rms_m,
+               "nominal_rms_m": float(self.rms_m[-1, 0]), "seeds": list(self.seeds),
+               "scenarios": list(self.scenarios), "wall_s": self.wall_s}
+        if self.reachable_rms_m is not None:
+            out.update({"reachable_from_sample": int(self.design.shift),
+                        "reachable_rms_m_per_trial": self.reachable_rms_m.tolist(),
+                        "reachable_worst_rms_m": float(np.max(self.reachable_rms_m[-1]))})
+        return out
+
+
+def rms_from_sample_m(r_m, x_m, first: int) -> np.ndarray:
+    """RMS of ``x - r`` over samples ``first`` to ``N - 1`` (m), per row of ``x_m`` ((S, N) m)."""
+    e = np.atleast_2d(np.asarray(x_m, float))[:, int(first):] - np.asarray(r_m, float)[int(first):]
+    return np.sqrt(np.mean(e ** 2, axis=1))
+
+
+def causal_floor_rms_m(r_m, shift: int) -> float:
+    """The whole-horizon RMS (m) that no input can go below: the samples ``0 .. shift - 1``
+    before the first command acts keep ``x = 0``, so they contribute ``r`` itself."""
+    r = np.asarray(r_m, float)
+    return float(np.sqrt(np.sum(r[:int(shift)] ** 2) / r.size))
 
 
 def trial_seed(problem_seed: int, trial: int) -> int:
@@ -469,9 +496,10 @@ def run_ilc(problem, controller: str = "ff", params: dict | None = None, *, tria
         tables = tables[:1].copy()
         res = run(tables, seeds[0])
     rms = [np.sqrt(np.mean((res.x_m - res.r_m) ** 2, axis=1))]
+    m = design.shift
+    reach = [rms_from_sample_m(res.r_m, res.x_m, m)]
     if progress:
         progress(f"ilc trial 0 (start: {start}): worst {rms[0].max() * 1e9:.2f} nm RMS")
-    m = design.shift
     L, Q = learning_operators(Jd, design)
     v_start = tables.copy()
     dv = np.zeros((S, n - m))
@@ -484,12 +512,15 @@ def run_ilc(problem, controller: str = "ff", params: dict | None = None, *, tria
         seeds.append(trial_seed(base_seed, j))
         res = run(tables, seeds[-1])
         rms.append(np.sqrt(np.mean((res.x_m - res.r_m) ** 2, axis=1)))
+        reach.append(rms_from_sample_m(res.r_m, res.x_m, m))
         if progress:
             progress(f"ilc trial {j}/{trials}: worst {rms[-1].max() * 1e9:.3f} nm RMS, nominal "
-                     f"{rms[-1][0] * 1e9:.3f} nm")
+                     f"{rms[-1][0] * 1e9:.3f} nm (from sample {m}: worst "
+                     f"{reach[-1].max() * 1e9:.3f} nm)")
     return ILCResult(controller=controller, design=design, rms_m=np.array(rms), tables_V=tables,
                      last=res, seeds=seeds, scenarios=scen, start=start,
-                     wall_s=time.perf_counter() - t0, start_V=v_start, dv_V=dv)
+                     wall_s=time.perf_counter() - t0, start_V=v_start, dv_V=dv,
+                     reachable_rms_m=np.array(reach))
 
 
 def applied_table(problem, u_applied_V) -> np.ndarray:
@@ -517,6 +548,10 @@ def write_trials(directory, result: ILCResult, problem, force: bool = False):
            "design": result.design.to_dict()}
     per = [{"rms_m_per_trial": result.rms_m[:, i].tolist()}
            for i in range(len(result.scenarios))]
+    if result.reachable_rms_m is not None:
+        doc["reachable_from_sample"] = int(result.design.shift)
+        for i, d in enumerate(per):
+            d["reachable_rms_m_per_trial"] = result.reachable_rms_m[:, i].tolist()
     summary = {"trials": doc["trials"], "start": result.start, "scenario": 0,
                "overrides": dict(result.scenarios[0]),
                "rms_m_per_trial": result.rms_m[:, 0].tolist(),

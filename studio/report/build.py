@@ -370,6 +370,14 @@ def _learning(doc, results, series):
                  for i in range(len(rms[0])))
     doc.add(Table(("scenario", "trial 0 RMS (nm)", f"trial {n} RMS (nm)", "contraction"), rows,
                   align=("l", "r", "r", "r")))
+    if "reachable_worst_rms_m" in ilc:
+        m = ilc["reachable_from_sample"]
+        doc.add(Paragraph(
+            f"The first {m} samples are out of any command's reach (the computation delay and "
+            f"the hold): the stage is still at rest there whatever the table, which alone gives "
+            f"{_nm(ilc['causal_floor_rms_m'])} nm RMS over the horizon on this reference.  Over "
+            f"the samples from {m} on, where learning acts, the last trial's worst RMS is "
+            f"{_nm(ilc['reachable_worst_rms_m'])} nm (`ilc.reachable_rms_m_per_trial`)."))
     labels = ["0 (nominal)"] + [str(i) for i in range(1, len(rms[0]))]
     doc.add(Figure("ilc_convergence", F.learning_convergence(
         rms, labels, "Iterative learning: RMS error per trial"),

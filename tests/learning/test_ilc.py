@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from studio.controllers.registry import with_table_feedforward
-from studio.learning.ilc import (ILCDesign, _contraction, design_ilc, learning_filter,
+from studio.learning.ilc import (ILCDesign, _contraction, causal_floor_rms_m, design_ilc,
+                                 learning_filter,
                                  q_filter_matrix, run_ilc, write_trials)
 from studio.learning.lifted import lifted_jacobian, relative_delay
 from studio.problem import parse_problem
@@ -88,6 +89,7 @@ def test_design_is_monotonic_on_every_scenario_and_learning_converges(scan, tmp_
     worst = res.rms_m.max(axis=1)
     r = res.last.r_m
     floor = np.sqrt(np.sum(r[:d.shift] ** 2) / r.size)
+    assert causal_floor_rms_m(r, d.shift) == pytest.approx(floor, rel=1e-15)
     assert d.shift == 2 and worst[0] > 2 * floor
     assert floor <= worst[-1] < 1.1 * floor
     # the written trials re-derive: the applied voltage replayed open loop gives x, and x - r
@@ -101,6 +103,12 @@ def test_design_is_monotonic_on_every_scenario_and_learning_converges(scan, tmp_
         rows = read_csv(tmp_path / "ilc" / f"{i}.csv")
         e = rows["x_m"] - rows["r_m"]
         assert np.sqrt(np.mean(e ** 2)) == pytest.approx(doc["scenarios"][i]["rms_m"], rel=1e-12)
+        # the reachable RMS: the same error from sample `shift` on, and before it x is exactly 0
+        reach = doc["scenarios"][i]["reachable_rms_m_per_trial"]
+        assert doc["reachable_from_sample"] == d.shift and len(reach) == 5
+        assert np.sqrt(np.mean(e[d.shift:] ** 2)) == pytest.approx(reach[-1], rel=1e-12)
+        assert np.all(rows["x_m"][:d.shift] == 0.0)
+        assert reach[-1] < 0.5 * res.rms_m[-1, i]   # the floor dominates the whole horizon
         io = IOChain.direct()
         rep = simulate(scan, OpenLoopVoltage(control_context(scan, io)), io=io,
                        r_ctrl=rows["u_V"], scenarios=[s])
