@@ -42,7 +42,7 @@ def test_bench_clip_short_horizon(tmp_path):
 
     out = tmp_path / "clip.json"
     doc = run_bench_clip(out, problem_path=CLIP, duration_s=0.03, max_iter=20,
-                         tune_max_iter=1)
+                         tune_max_iter=1, ilc_trials=2)
     assert doc["horizon"]["n_samples"] == 301
     assert json.loads(out.read_text())["t1"] == json.loads(json.dumps(doc["t1"]))
 
@@ -71,6 +71,20 @@ def test_bench_clip_short_horizon(tmp_path):
         max(t2["loop_rms_m"]) / max(t2["own_optimum_rms_m"]))
     assert doc["targets"]["loop_worst_within_10pct_of_max_own_optimum"] == (
         t2["ratio_worst_loop_over_max_own_optimum"] <= 1.10)
+    # the best of the loops built on the table, the learning one re-derived from its trials
+    loops = t2["loops"]
+    assert set(loops) == {"ff-pid", "ilc"}
+    assert t2["best_loop"] == min(loops, key=lambda k: max(loops[k]["rms_m"]))
+    assert t2["loop_rms_m"] == loops[t2["best_loop"]]["rms_m"]
+    from studio.outputs import read_csv
+
+    runs = tmp_path / "clip" / "ilc"
+    r_ref = problem.reference_m(problem.time_s())
+    for i, rms in enumerate(loops["ilc"]["rms_m"]):
+        rows = read_csv(runs / f"{i}.csv")
+        np.testing.assert_array_equal(rows["r_m"], r_ref)
+        assert np.all(rows["u_V"] >= lo - 1e-12) and np.all(rows["u_V"] <= hi + 1e-12)
+        assert np.sqrt(np.mean((rows["x_m"] - rows["r_m"]) ** 2)) == pytest.approx(rms, rel=1e-12)
 
     # and the file is not replaced without force
     with pytest.raises(StudioError) as exc:

@@ -10,10 +10,16 @@ scenarios) two targets are measured, on a horizon cut to :data:`DURATION_S` (one
   the same NLP started from a constant mid-range voltage; alongside, the convex QP on the linear
   ZOH model with the hysteretic force taken along the reference
   (:func:`studio.tune.lifted_qp.lifted_qp`), its voltage simulated on the nonlinear model.
-* T2: the worst scenario of the ``ff-pid`` loop tuned on the nominal optimal table
-  (:func:`studio.tune.tuner.tune` with ``feedforward="optimal"``, the problem's whole I/O chain)
-  within 10 % of the largest of the scenarios' own optima (each scenario's optimal feedforward
-  computed knowing that scenario).
+* T2: the worst scenario of the best loop built on the nominal optimal table within 10 % of the
+  largest of the scenarios' own optima (each scenario's optimal feedforward computed knowing
+  that scenario).  The loops: ``ff-pid`` tuned on the table (:func:`studio.tune.tuner.tune`
+  with ``feedforward="optimal"``, the problem's whole I/O chain), and ``ilc`` started from the
+  table, each scenario learning its own within the voltage range
+  (:mod:`studio.learning.constrained`) over :data:`ILC_TRIALS` trials with the same I/O chain.
+  The learning loop runs by default on horizons up to :data:`ILC_DEFAULT_MAX_SAMPLES` samples
+  (its lifted design grows as N^3): ``problems/clip_fast.toml`` (the same stage and descent
+  speed, ten times as fast over a tenth of the stroke, 1001 samples) is the case where both
+  loops are measured.
 
 Every optimum's RMS is re-derived by simulating its voltage open loop with
 :func:`studio.simulate.simulate` (:class:`studio.controllers.open_loop.OpenLoopVoltage`, the
@@ -32,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from studio.errors import StudioError
+from studio.errors import DesignError, StudioError
 
 __all__ = ["run_bench_clip", "open_loop_rms", "DURATION_S", "MAX_ITER", "PROBLEM"]
 
@@ -46,6 +52,34 @@ TOL = 1e-9
 PROBLEM = "problems/clip.toml"
 #: the tuned loop
 CONTROLLER = "ff-pid"
+#: the learning loop started from the nominal optimal table, and its trials
+ILC = "ilc"
+ILC_TRIALS = 10
+#: the longest horizon on which the learning loop runs by default: its lifted design grows as
+#: N^3 (measured at 6001 samples: one learning filter 87 s, each contraction check 16-60 s)
+ILC_DEFAULT_MAX_SAMPLES = 2001
+
+
+def _ilc_loop(prob, table_V, scenarios, trials, seed, out, force, say) -> dict:
+    """ILC (no feedback under the table) started from the nominal optimal table ``table_V``
+    (V): each scenario learns its own table within the voltage range
+    (:mod:`studio.learning.constrained`) over ``trials`` trials with the problem's whole I/O
+    chain; the trials are written under ``<out stem>/ilc/`` so that every RMS re-derives from
+    its applied voltage."""
+    from studio.learning.ilc import run_ilc, write_trials
+
+    directory = out.with_suffix("") / ILC
+    res = run_ilc(prob, "ff", trials=int(trials), start="optimal", start_table_V=table_V,
+                  scenarios=scenarios, seed=seed, progress=say)
+    write_trials(directory, res, prob, force=force)
+    d = res.design.to_dict()
+    d.pop("candidates")
+    return {"controller": ILC, "base": "ff", "feedforward": "optimal (nominal table, the "
+            "first table of every scenario)", "trials": int(trials),
+            "rms_m": [float(v) for v in res.rms_m[-1]],
+            "worst_rms_m_per_trial": res.rms_m.max(axis=1).tolist(),
+            "bounded_steps": len(res.bounded_steps), "voltage_range_V": list(res.voltage_range_V),
+            "design": d, "runs": str(directory), "wall_s": float(res.wall_s)}
 
 
 def open_loop_rms(problem, u_cmd_V, scenarios: list[dict]) -> np.ndarray:
@@ -113,7 +147,7 @@ def run_bench_clip(out_path="results/bench/clip.json", force: bool = False,
                    problem_path: str | None = None, *, problem=None, seed: int | None = None,
                    duration_s: float | None = None, max_iter: int | None = None,
                    tune_max_iter: int | None = None, hessian: str = "lbfgs", qp: bool = True,
-                   verbose: bool = False) -> dict:
+                   ilc_trials: int | None = None, verbose: bool = False) -> dict:
     """Measure the two clip-limited targets and write the JSON (see the module docstring).
 
     Parameters
@@ -139,6 +173,11 @@ def run_bench_clip(out_path="results/bench/clip.json", force: bool = False,
         about 45 s).
     qp : bool
         Also solve the QP on the linear part (T1's second comparison).
+    ilc_trials : int, optional
+        Trials of the learning loop on the nominal optimal table (T2's second loop; 0: none;
+        default :data:`ILC_TRIALS` on horizons up to :data:`ILC_DEFAULT_MAX_SAMPLES` samples,
+        none above, the reason recorded in ``t2.not_designed``).  Its trials are written beside
+        the JSON (``<out stem>/ilc/``).
     verbose : bool
         Progress messages on stderr.
 
@@ -153,7 +192,7 @@ def run_bench_clip(out_path="results/bench/clip.json", force: bool = False,
         A horizon that is not positive, an iteration count below 1, an existing result without
         ``force``, or a failing solve.
     """
-    from studio.outputs import check_out_file, json_safe, write_text
+    from studio.outputs import check_out_file, check_target, json_safe, write_text
     from studio.problem import load_problem
     from studio.tune.lifted_qp import hysteretic_offset_V, lifted_qp
     from studio.tune.optimal_ff import optimal_feedforward, voltage_bounds
@@ -175,6 +214,15 @@ def run_bench_clip(out_path="results/bench/clip.json", force: bool = False,
     prob = dataclasses.replace(base, reference=ref, seed=seed)
     n_samples = int(prob.time_s().size)
     scen = [dict(s) for s in prob.scenarios()]
+    skipped_ilc = None
+    if ilc_trials is None:
+        ilc_trials = ILC_TRIALS if n_samples <= ILC_DEFAULT_MAX_SAMPLES else 0
+        if not ilc_trials:
+            skipped_ilc = (f"not run by default on {n_samples} samples (above "
+                           f"ILC_DEFAULT_MAX_SAMPLES = {ILC_DEFAULT_MAX_SAMPLES}: the lifted "
+                           "design grows as N^3); pass ilc_trials (--ilc-trials N) to run it")
+    if ilc_trials:
+        check_target(out.with_suffix("") / ILC, force, "ILC trials")
     lo, hi = voltage_bounds(prob)
     free_min = _free_inverse_min_V(prob)
     say(f"{n_samples} samples ({ref.duration_s:g} s), {len(scen)} scenarios; the free inverse "
@@ -231,12 +279,31 @@ def run_bench_clip(out_path="results/bench/clip.json", force: bool = False,
                 max_iter=tune_max_iter)
     tune_wall = time.perf_counter() - t0
     table_rms = [float(v) for v in open_loop_rms(prob, nominal.u_cmd_V, scen)]
-    loop_rms = [float(v) for v in loop.scenario_rms_m]
     own_rms = [o["rms_m"] for o in own]
-    worst_loop, max_own = max(loop_rms), max(own_rms)
+    max_own = max(own_rms)
+    loops = {CONTROLLER: {"controller": CONTROLLER, "feedforward": "optimal (nominal table)",
+                          "rms_m": [float(v) for v in loop.scenario_rms_m],
+                          "params": dict(loop.params), "converged": bool(loop.converged),
+                          "message": loop.message, "evaluations": int(loop.evaluations),
+                          "wall_s": tune_wall}}
+    say(f"T2: {CONTROLLER} worst {max(loops[CONTROLLER]['rms_m']) * 1e9:.4g} nm, largest own "
+        f"optimum {max_own * 1e9:.4g} nm ({tune_wall:.0f} s)")
+    not_designed = {} if skipped_ilc is None else {ILC: skipped_ilc}
+    if ilc_trials:
+        try:
+            loops[ILC] = _ilc_loop(prob, nominal.u_cmd_V, scen, ilc_trials, seed, out, force,
+                                   say)
+            say(f"T2: {ILC} worst {max(loops[ILC]['rms_m']) * 1e9:.4g} nm after {ilc_trials} "
+                f"trials ({loops[ILC]['wall_s']:.0f} s)")
+        except DesignError as exc:   # measured and kept: no learning law for this horizon
+            not_designed[ILC] = str(exc)
+            say(f"T2: {ILC} not designed: {exc}")
+    best = min(loops, key=lambda k: max(loops[k]["rms_m"]))
+    loop_rms = loops[best]["rms_m"]
+    worst_loop = max(loop_rms)
     ratio = worst_loop / max_own
-    say(f"T2: loop worst {worst_loop * 1e9:.4g} nm (scenario {int(np.argmax(loop_rms))}), "
-        f"largest own optimum {max_own * 1e9:.4g} nm, ratio {ratio:.3f} ({tune_wall:.0f} s)")
+    say(f"T2: the best loop on the table is {best}: worst {worst_loop * 1e9:.4g} nm "
+        f"(scenario {int(np.argmax(loop_rms))}), ratio {ratio:.3f}")
 
     doc = {
         "benchmark": "clip",
@@ -251,11 +318,9 @@ def run_bench_clip(out_path="results/bench/clip.json", force: bool = False,
         "t2": {"own_optimum_rms_m": own_rms, "own_optima": own, "loop_rms_m": loop_rms,
                "nominal_table_open_loop_rms_m": table_rms,
                "worst_loop_rms_m": worst_loop, "max_own_optimum_rms_m": max_own,
-               "ratio_worst_loop_over_max_own_optimum": ratio,
-               "loop": {"controller": CONTROLLER, "feedforward": "optimal (nominal table)",
-                        "params": dict(loop.params), "converged": bool(loop.converged),
-                        "message": loop.message, "evaluations": int(loop.evaluations),
-                        "wall_s": tune_wall}},
+               "ratio_worst_loop_over_max_own_optimum": ratio, "best_loop": best,
+               "loops": loops, "not_designed": not_designed,
+               "ratio_per_loop": {k: max(v["rms_m"]) / max_own for k, v in loops.items()}},
         "targets": {"optimal_ff_within_5pct_of_independent": bool(rel <= 0.05),
                     "loop_worst_within_10pct_of_max_own_optimum": bool(ratio <= 1.10)},
         "nominal_u_cmd_V": [float(v) for v in nominal.u_cmd_V],
@@ -284,10 +349,16 @@ def run_bench_clip(out_path="results/bench/clip.json", force: bool = False,
             "nonlinear problem), its voltage then simulated on the nonlinear stage: a feasible "
             "voltage, so an upper bound of the optimum, not a target.",
             "T2: own_optimum_rms_m[s] is scenario s's optimal feedforward computed knowing s "
-            "(scenario 0 reuses T1's nominal solve); loop_rms_m[s] is ff-pid tuned by "
+            "(scenario 0 reuses T1's nominal solve); t2.loops['ff-pid'].rms_m[s] is ff-pid tuned by "
             "studio.tune.tuner.tune(feedforward='optimal') on the nominal optimal table and "
             "evaluated over every scenario with the problem's whole I/O chain (DAC and ADC "
             "quantisation, 1 nm sensor noise, delay), which the own optima do not carry; "
+            "t2.loops holds every loop built on the table: ff-pid as above, and ilc: each "
+            "scenario learning its own table from the nominal optimal one over "
+            "t2.loops.ilc.trials trials (no feedback, the same I/O chain, fresh noise every "
+            "trial, every update kept within the voltage range), its last trial's RMS; its "
+            "trials (applied voltage per scenario) under t2.loops.ilc.runs. loop_rms_m is the "
+            "best loop's (t2.best_loop, the smallest worst case). "
             "ratio = max(loop_rms_m) / max(own_optimum_rms_m), target <= 1.10. "
             "nominal_table_open_loop_rms_m[s]: the nominal optimal voltage alone played open "
             "loop in scenario s (as the own optima: no quantisation or noise), a diagnostic of "

@@ -37,6 +37,19 @@ DEFAULT_DIR = Path("results") / "bench"
 
 
 
+def trials_type(text: str) -> int:
+    """A count of learning trials, 0 to 100 (argparse type)."""
+    import argparse
+
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number of trials, got {text!r}")
+    if not 0 <= n <= 100:
+        raise argparse.ArgumentTypeError(f"expected 0 to 100 trials, got {n}")
+    return n
+
+
 def _add_delegate(sub, name, help_text):
     p = sub.add_parser(name, help=help_text, description=f"{help_text} (implemented by "
                        f"{DELEGATES[name][0]}.{DELEGATES[name][1]}).")
@@ -58,6 +71,8 @@ def _add_delegate(sub, name, help_text):
     p.add_argument("--steps", type=count_type(MAX_SAMPLES, "MAX_SAMPLES"),
                    default=None, metavar="N", help="simulated steps")
     p.add_argument("--no-study", action="store_true", help="skip optional studies")
+    p.add_argument("--ilc-trials", type=trials_type, default=None, metavar="N",
+                   help="clip: trials of the learning loop on the optimal table (0: none)")
     p.add_argument("--verbose", "-v", action="store_true", help="print progress")
     add_force(p)
     add_json(p)
@@ -111,7 +126,8 @@ def add_parser(subparsers):
              "clip": "clip-limited triangle: the optimal feedforward against an independent "
                      "optimum, and the loop on its table against each scenario's own optimum "
                      "(--duration: horizon, default 0.6 s; --max-iter: IPOPT iterations per "
-                     "solve, default 300)"}
+                     "solve, default 300; --ilc-trials: learning trials on the table, "
+                     "default 10, 0: none)"}
     for name in DELEGATES:
         _add_delegate(sub, name, helps[name])
     p.set_defaults(func=_no_bench)
@@ -197,6 +213,7 @@ def _call_delegate(name: str, args) -> dict:
             if args.controllers else None,
             "n_steps": args.steps, "verbose": args.verbose,
             "study": False if args.no_study else None,
+            "ilc_trials": getattr(args, "ilc_trials", None),
             "progress": args.verbose or None}
     opts = {k: v for k, v in opts.items() if v is not None}
     params = list(inspect.signature(fn).parameters.values())

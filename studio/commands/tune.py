@@ -117,9 +117,15 @@ def run_ilc_command(args, problem) -> int:
     print(f"ilc on {result.controller} ({args.trials} trials, {len(result.scenarios)} scenarios, "
           f"{result.wall_s:.1f} s): gain {d.gain}, Q cutoff {q}, rho {d.rho_rel:g}, "
           f"contraction {max(d.contraction):.4f}")
+    reach = result.reachable_rms_m
     for j, row in enumerate(result.rms_m):
         print(f"  trial {j:3d}: worst RMS {row.max() * 1e9:9.3f} nm, nominal "
-              f"{row[0] * 1e9:9.3f} nm")
+              f"{row[0] * 1e9:9.3f} nm; from sample {d.shift} (reachable) worst "
+              f"{reach[j].max() * 1e9:9.3f} nm")
+    if result.bounded_steps:
+        lo, hi = result.voltage_range_V
+        print(f"  {len(result.bounded_steps)} updates kept within [{lo:g}, {hi:g}] V (the "
+              "norm-optimal step within the range)")
     if args.out:
         print(f"  wrote {args.out}")
     return 0

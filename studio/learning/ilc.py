@@ -32,15 +32,36 @@ import numpy as np
 from studio.controllers.registry import TABLE_HOSTS, with_table_feedforward
 from studio.controllers.table import table_samples
 from studio.errors import DesignError
+from studio.learning.constrained import box_step, normal_inverse
 from studio.learning.lifted import lifted_jacobian, relative_delay
 
 __all__ = ["ILCDesign", "ILCResult", "design_ilc", "run_ilc", "q_filter_matrix",
            "learning_filter", "learning_operators", "design_jacobian", "MAX_ILC_SAMPLES",
-           "rms_from_sample_m", "causal_floor_rms_m",
+           "rms_from_sample_m", "causal_floor_rms_m", "lifted_design_bytes",
            "GAINS", "Q_CUTOFFS", "RHOS"]
 
-#: the longest trial the lifted design handles (dense N x N matrices: 5000 samples, 200 MB each)
+#: the longest trial whose learning matrices are exported to C (dense (N - m)^2 matrices on the
+#: DSP: 5000 samples, 100 MB in float); the design in Python is bounded by memory instead
 MAX_ILC_SAMPLES = 5000
+#: dense N x N matrices the design holds at once besides one per scenario (the design model's,
+#: the learning filter, H^-1 of a constrained step, the Q filters, temporaries of the solves)
+DESIGN_MATRICES = 10
+#: the share of the machine's physical memory the lifted design may take
+MEMORY_SHARE = 0.6
+
+
+def lifted_design_bytes(n_samples: int, n_scenarios: int) -> int:
+    """Memory the lifted design of a trial of ``n_samples`` over ``n_scenarios`` takes, bytes."""
+    return 8 * int(n_samples) ** 2 * (int(n_scenarios) + DESIGN_MATRICES)
+
+
+def _physical_memory_bytes() -> int | None:
+    import os
+
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return None
 #: learning gains tried by the design
 GAINS = (1.0, 0.8, 0.6, 0.4)
 #: Q-filter cutoffs tried, as fractions of the Nyquist frequency (None: no filter)
@@ -99,7 +120,8 @@ class ILCDesign:
     predicted_rms_m : list of float
         Predicted RMS per scenario after the design's trial count (lifted linear model), m.
     candidates : list of dict
-        Every candidate checked: its settings, worst contraction and predicted worst RMS.
+        Every candidate: its settings and predicted worst RMS, and for those checked the
+        contraction per scenario (up to the first scenario at or above 1, which rejects it).
     """
 
     gain: float
@@ -169,6 +191,12 @@ class ILCResult:
         at speed they set a floor under the whole-horizon RMS that no input can lower
         (:func:`causal_floor_rms_m`); this is the error learning acts on, the usual
         trial-domain definition of lifted ILC (the error shifted by the relative degree).
+    bounded_steps : list of dict
+        The updates whose unconstrained step would have left the voltage range, solved within
+        it instead (:mod:`studio.learning.constrained`): ``trial``, ``scenario`` and
+        ``samples_at_bound``.
+    voltage_range_V : tuple of float, optional
+        The range every table is kept in, V (the actuator's, :func:`voltage_bounds`).
     """
 
     controller: str
@@ -183,6 +211,8 @@ class ILCResult:
     start_V: np.ndarray | None = None
     dv_V: np.ndarray | None = None
     reachable_rms_m: np.ndarray | None = None
+    bounded_steps: list = field(default_factory=list)
+    voltage_range_V: tuple | None = None
 
     @property
     def worst_rms_m(self) -> float:
@@ -195,6 +225,9 @@ class ILCResult:
                "rms_m_per_trial": self.rms_m.tolist(), "worst_rms_m": self.worst_rms_m,
                "nominal_rms_m": float(self.rms_m[-1, 0]), "seeds": list(self.seeds),
                "scenarios": list(self.scenarios), "wall_s": self.wall_s}
+        if self.voltage_range_V is not None:
+            out.update({"voltage_range_V": list(self.voltage_range_V),
+                        "bounded_steps": list(self.bounded_steps)})
         if self.reachable_rms_m is not None:
             out.update({"reachable_from_sample": int(self.design.shift),
                         "reachable_rms_m_per_trial": self.reachable_rms_m.tolist(),
@@ -386,7 +419,11 @@ def design_ilc(J_design: np.ndarray, J_scen: list, e0: list, trials: int, noise_
                           "predicted_rms_m": pred[k].tolist(), "_L": L})
     cands.sort(key=lambda d: d["predicted_worst_rms_m"])
     for d in cands:
-        rad = [_contraction(qs[d["q_cutoff"]], d["gain"], d["_L"], J) for J in Js]
+        rad = []
+        for J in Js:   # a scenario at or above 1 rejects the candidate: the rest is not needed
+            rad.append(_contraction(qs[d["q_cutoff"]], d["gain"], d["_L"], J))
+            if rad[-1] >= 1.0:
+                break
         d["contraction"] = rad
         if progress:
             progress(f"ILC candidate gamma={d['gain']}, Q={d['q_cutoff']}, rho={d['rho_rel']}: "
@@ -409,7 +446,8 @@ def design_ilc(J_design: np.ndarray, J_scen: list, e0: list, trials: int, noise_
 def run_ilc(problem, controller: str = "ff", params: dict | None = None, *, trials: int = 10,
             start: str = "inverse", start_table_V: np.ndarray | None = None,
             scenarios: list | None = None, seed: int | None = None, design: ILCDesign | None = None,
-            progress=None, trial_runner=None, on_design=None, **options) -> ILCResult:
+            progress=None, trial_runner=None, on_design=None, constrained: bool = True,
+            **options) -> ILCResult:
     """Learn each scenario's voltage table over ``trials`` trials.
 
     Parameters
@@ -443,6 +481,11 @@ def run_ilc(problem, controller: str = "ff", params: dict | None = None, *, tria
         has one scenario, the runner's, with empty overrides.
     on_design : callable, optional
         Called with the :class:`ILCDesign` once it is known (before the first learning trial).
+    constrained : bool
+        When an update would take a table out of the actuator's voltage range: solve the
+        norm-optimal step within the range (True, :func:`studio.learning.constrained.box_step`)
+        or clip the updated table to it (False: the plain projection, which keeps asking for the
+        voltage the actuator cannot give; for comparison).
     **options
         Structural options of the feedback controller (``filter_order=``...).
 
@@ -451,6 +494,7 @@ def run_ilc(problem, controller: str = "ff", params: dict | None = None, *, tria
     ILCResult
     """
     from studio.simulate import control_context
+    from studio.tune.optimal_ff import voltage_bounds
 
     t0 = time.perf_counter()
     if controller not in TABLE_HOSTS:
@@ -459,14 +503,17 @@ def run_ilc(problem, controller: str = "ff", params: dict | None = None, *, tria
     if int(trials) < 1:
         raise DesignError("ilc: trials must be at least 1")
     n = len(problem.time_s())
-    if n > MAX_ILC_SAMPLES:
-        raise DesignError(f"ilc: a trial of {n} samples is above MAX_ILC_SAMPLES = "
-                          f"{MAX_ILC_SAMPLES} (the lifted design is dense); shorten "
-                          "[reference] duration_s to a few periods")
     ctx = control_context(problem)
     host = with_table_feedforward(controller, ctx, params, **options)
     scen = list(scenarios if scenarios is not None else problem.scenarios())
     S = len(scen)
+    need, have = lifted_design_bytes(n, S if design is None else 1), _physical_memory_bytes()
+    if have is not None and need > MEMORY_SHARE * have:
+        raise DesignError(f"ilc: a trial of {n} samples over {S} scenarios needs about "
+                          f"{need / 1e9:.1f} GB of dense lifted matrices, above "
+                          f"{100 * MEMORY_SHARE:.0f} % of this machine's {have / 1e9:.1f} GB; "
+                          "shorten [reference] duration_s to a few periods or vary fewer "
+                          "[variation] parameters")
     base_seed = problem.seed if seed is None else int(seed)
     if start == "inverse":
         v0 = inverse_table(problem, ctx)
@@ -503,11 +550,28 @@ def run_ilc(problem, controller: str = "ff", params: dict | None = None, *, tria
     L, Q = learning_operators(Jd, design)
     v_start = tables.copy()
     dv = np.zeros((S, n - m))
+    lo, hi = voltage_bounds(problem)
+    Hinv, bounded = None, []
     for j in range(1, int(trials) + 1):
         e = res.r_m[None, :] - res.y_m   # measured: what the controller sees
-        dv = (dv + design.gain * (e[:, m:] @ L.T)) @ Q.T
+        step = e[:, m:] @ L.T
+        v_now = tables[:, :n - m]
+        out = (v_now + step > hi) | (v_now + step < lo)
+        for i in np.flatnonzero(out.any(axis=1)):
+            # the table would leave the voltage range: the norm-optimal step within it
+            if Hinv is None and constrained:
+                Hinv = normal_inverse(Jd[m:, :n - m], design.rho_rel)
+            active = int(np.sum(out[i]))
+            if constrained:
+                step[i], active = box_step(Hinv, step[i], lo - v_now[i], hi - v_now[i])
+            bounded.append({"trial": j, "scenario": int(i), "samples_at_bound": active,
+                            "constrained": bool(constrained)})
+        dv = (dv + design.gain * step) @ Q.T
         tables = v_start.copy()
         tables[:, :n - m] += dv
+        if bounded:   # the Q filter may round a clipped corner past the range
+            tables[:, :n - m] = np.clip(tables[:, :n - m], lo, hi)
+            dv = tables[:, :n - m] - v_start[:, :n - m]
         tables[:, n - m:] = tables[:, n - m - 1:n - m]   # never acts within the horizon
         seeds.append(trial_seed(base_seed, j))
         res = run(tables, seeds[-1])
@@ -520,7 +584,8 @@ def run_ilc(problem, controller: str = "ff", params: dict | None = None, *, tria
     return ILCResult(controller=controller, design=design, rms_m=np.array(rms), tables_V=tables,
                      last=res, seeds=seeds, scenarios=scen, start=start,
                      wall_s=time.perf_counter() - t0, start_V=v_start, dv_V=dv,
-                     reachable_rms_m=np.array(reach))
+                     reachable_rms_m=np.array(reach), bounded_steps=bounded,
+                     voltage_range_V=(lo, hi))
 
 
 def applied_table(problem, u_applied_V) -> np.ndarray:
@@ -548,6 +613,9 @@ def write_trials(directory, result: ILCResult, problem, force: bool = False):
            "design": result.design.to_dict()}
     per = [{"rms_m_per_trial": result.rms_m[:, i].tolist()}
            for i in range(len(result.scenarios))]
+    if result.voltage_range_V is not None:
+        doc.update({"voltage_range_V": list(result.voltage_range_V),
+                    "bounded_steps": list(result.bounded_steps)})
     if result.reachable_rms_m is not None:
         doc["reachable_from_sample"] = int(result.design.shift)
         for i, d in enumerate(per):
