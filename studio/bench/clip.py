@@ -66,7 +66,8 @@ def _ilc_loop(prob, table_V, scenarios, trials, seed, out, force, say) -> dict:
     (:mod:`studio.learning.constrained`) over ``trials`` trials with the problem's whole I/O
     chain; the trials are written under ``<out stem>/ilc/`` so that every RMS re-derives from
     its applied voltage."""
-    from studio.learning.ilc import run_ilc, write_trials
+    from studio.learning.ilc import run_ilc
+    from studio.learning.trial_files import write_trials
 
     directory = out.with_suffix("") / ILC
     res = run_ilc(prob, "ff", trials=int(trials), start="optimal", start_table_V=table_V,

@@ -11,7 +11,7 @@ one, per scenario.  The device measures ``r - y`` (its sensor); the simulation r
 
 Every scenario's last device trial is written under ``<out stem>/<index>/`` (``0.csv``
 ``t_s,r_m,x_m,y_m,u_V``, ``device.json``, ``table.json``), the simulated trials under
-``<out stem>/simulated/`` (:func:`studio.learning.ilc.write_trials`).
+``<out stem>/simulated/`` (:func:`studio.learning.trial_files.write_trials`).
 """
 
 from __future__ import annotations
@@ -40,7 +40,8 @@ def run_bench_device(out_path="results/bench/device.json", force: bool = False,
     from studio.device.server import DeviceServer
     from studio.device.session import DeviceSession, connect, disconnect
     from studio.device.simulator import SimulatedController
-    from studio.learning.ilc import run_ilc, write_trials
+    from studio.learning.ilc import run_ilc
+    from studio.learning.trial_files import write_trials
     from studio.outputs import check_out_file, check_target, write_text
     from studio.problem import load_problem
 

@@ -77,8 +77,8 @@ def run_bench_scan(out_path="results/bench/scan.json", force: bool = False,
     """Run the benchmark and write its JSON (``max_iter``: ILC trials, default 10)."""
     from studio.controllers.registry import build_controller
     from studio.controllers.repetitive import memory_report, tune_rc
-    from studio.learning.ilc import (causal_floor_rms_m, rms_from_sample_m, run_ilc,
-                                     write_trials)
+    from studio.learning.ilc import causal_floor_rms_m, rms_from_sample_m, run_ilc
+    from studio.learning.trial_files import write_trials
     from studio.outputs import check_out_file, check_target, write_text
     from studio.problem import load_problem
     from studio.scenario_runs import write_scenario_runs

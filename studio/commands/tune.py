@@ -82,7 +82,8 @@ def run_ilc_command(args, problem) -> int:
     """``studio tune ilc``: learn each scenario's table; ``--out DIR`` writes the trials."""
     from studio.cli import emit_json
     from studio.errors import StudioError
-    from studio.learning.ilc import run_ilc, write_trials
+    from studio.learning.ilc import run_ilc
+    from studio.learning.trial_files import write_trials
     from studio.outputs import check_target
 
     if args.out:

@@ -33,7 +33,9 @@ from studio.controllers.registry import TABLE_HOSTS, with_table_feedforward
 from studio.controllers.table import table_samples
 from studio.errors import DesignError
 from studio.learning.constrained import box_step, normal_inverse
-from studio.learning.lifted import lifted_jacobian, relative_delay
+from studio.learning import lifted
+from studio.learning.lifted import (MEMORY_SHARE, causal_floor_rms_m, lifted_design_bytes,
+                                    lifted_jacobian, relative_delay, rms_from_sample_m)
 
 __all__ = ["ILCDesign", "ILCResult", "design_ilc", "run_ilc", "q_filter_matrix",
            "learning_filter", "learning_operators", "design_jacobian", "MAX_ILC_SAMPLES",
@@ -43,25 +45,6 @@ __all__ = ["ILCDesign", "ILCResult", "design_ilc", "run_ilc", "q_filter_matrix",
 #: the longest trial whose learning matrices are exported to C (dense (N - m)^2 matrices on the
 #: DSP: 5000 samples, 100 MB in float); the design in Python is bounded by memory instead
 MAX_ILC_SAMPLES = 5000
-#: dense N x N matrices the design holds at once besides one per scenario (the design model's,
-#: the learning filter, H^-1 of a constrained step, the Q filters, temporaries of the solves)
-DESIGN_MATRICES = 10
-#: the share of the machine's physical memory the lifted design may take
-MEMORY_SHARE = 0.6
-
-
-def lifted_design_bytes(n_samples: int, n_scenarios: int) -> int:
-    """Memory the lifted design of a trial of ``n_samples`` over ``n_scenarios`` takes, bytes."""
-    return 8 * int(n_samples) ** 2 * (int(n_scenarios) + DESIGN_MATRICES)
-
-
-def _physical_memory_bytes() -> int | None:
-    import os
-
-    try:
-        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
-    except (ValueError, OSError, AttributeError):
-        return None
 #: learning gains tried by the design
 GAINS = (1.0, 0.8, 0.6, 0.4)
 #: Q-filter cutoffs tried, as fractions of the Nyquist frequency (None: no filter)
@@ -233,19 +216,6 @@ class ILCResult:
                         "reachable_rms_m_per_trial": self.reachable_rms_m.tolist(),
                         "reachable_worst_rms_m": float(np.max(self.reachable_rms_m[-1]))})
         return out
-
-
-def rms_from_sample_m(r_m, x_m, first: int) -> np.ndarray:
-    """RMS of ``x - r`` over samples ``first`` to ``N - 1`` (m), per row of ``x_m`` ((S, N) m)."""
-    e = np.atleast_2d(np.asarray(x_m, float))[:, int(first):] - np.asarray(r_m, float)[int(first):]
-    return np.sqrt(np.mean(e ** 2, axis=1))
-
-
-def causal_floor_rms_m(r_m, shift: int) -> float:
-    """The whole-horizon RMS (m) that no input can go below: the samples ``0 .. shift - 1``
-    before the first command acts keep ``x = 0``, so they contribute ``r`` itself."""
-    r = np.asarray(r_m, float)
-    return float(np.sqrt(np.sum(r[:int(shift)] ** 2) / r.size))
 
 
 def trial_seed(problem_seed: int, trial: int) -> int:
@@ -507,7 +477,8 @@ def run_ilc(problem, controller: str = "ff", params: dict | None = None, *, tria
     host = with_table_feedforward(controller, ctx, params, **options)
     scen = list(scenarios if scenarios is not None else problem.scenarios())
     S = len(scen)
-    need, have = lifted_design_bytes(n, S if design is None else 1), _physical_memory_bytes()
+    need = lifted_design_bytes(n, S if design is None else 1)
+    have = lifted.physical_memory_bytes()
     if have is not None and need > MEMORY_SHARE * have:
         raise DesignError(f"ilc: a trial of {n} samples over {S} scenarios needs about "
                           f"{need / 1e9:.1f} GB of dense lifted matrices, above "
@@ -591,44 +562,3 @@ def run_ilc(problem, controller: str = "ff", params: dict | None = None, *, tria
 def applied_table(problem, u_applied_V) -> np.ndarray:
     """The table that applies ``u_applied_V`` through the problem's computation delay."""
     return table_samples(u_applied_V, problem.sensor.delay_samples)
-
-
-def write_trials(directory, result: ILCResult, problem, force: bool = False):
-    """Write an ILC run so that every number can be re-derived from its applied voltage
-    (:func:`studio.scenario_runs.write_scenario_runs`): ``DIR/<index>.csv`` of the last trial,
-    ``DIR/tables.csv`` (``t_s`` and every scenario's next table ``v<index>_V``),
-    ``DIR/scenarios.json`` with the RMS of every trial, the noise seeds and the learning law, and
-    ``DIR/table.json``: the nominal scenario's (index 0) learned table ``v0_V`` as a wave-table
-    file (:mod:`studio.controllers.table_file`, source ``"ilc"``, base the feedback under the
-    table, with its first table ``start_V`` and learned correction ``dv_V``), for ``studio
-    codegen table --table DIR/table.json [--learning DIR]``."""
-    from studio.controllers.table_file import table_document, table_text
-    from studio.scenario_runs import write_scenario_runs
-
-    res = result.last
-    tables = {"t_s": res.t_s}
-    tables.update({f"v{i}_V": result.tables_V[i] for i in range(len(result.scenarios))})
-    doc = {"controller": "ilc", "base": result.controller, "start": result.start,
-           "trials": int(result.rms_m.shape[0] - 1), "seeds": result.seeds,
-           "design": result.design.to_dict()}
-    per = [{"rms_m_per_trial": result.rms_m[:, i].tolist()}
-           for i in range(len(result.scenarios))]
-    if result.voltage_range_V is not None:
-        doc.update({"voltage_range_V": list(result.voltage_range_V),
-                    "bounded_steps": list(result.bounded_steps)})
-    if result.reachable_rms_m is not None:
-        doc["reachable_from_sample"] = int(result.design.shift)
-        for i, d in enumerate(per):
-            d["reachable_rms_m_per_trial"] = result.reachable_rms_m[:, i].tolist()
-    summary = {"trials": doc["trials"], "start": result.start, "scenario": 0,
-               "overrides": dict(result.scenarios[0]),
-               "rms_m_per_trial": result.rms_m[:, 0].tolist(),
-               "note": "the table after the last trial's update: what the next trial plays"}
-    learned = {} if result.start_V is None else {"start_V": result.start_V[0],
-                                                  "dv_V": result.dv_V[0]}
-    wave = table_document(result.tables_V[0], problem, period_s=problem.Ts_s, source="ilc",
-                          base=result.controller, result=summary, **learned)
-    return write_scenario_runs(directory, res, problem, document=doc, per_scenario=per,
-                               extra_csv={"tables.csv": tables},
-                               extra_text={"table.json": table_text(wave)}, force=force,
-                               what="ILC trials")

@@ -19,7 +19,8 @@ import numpy as np
 
 from studio.simulate import ClosedLoop
 
-__all__ = ["lifted_jacobian", "relative_delay"]
+__all__ = ["lifted_jacobian", "relative_delay", "rms_from_sample_m", "causal_floor_rms_m",
+           "lifted_design_bytes", "physical_memory_bytes", "DESIGN_MATRICES", "MEMORY_SHARE"]
 
 
 def _step_jacobians(loop: ClosedLoop) -> ca.Function:
@@ -95,3 +96,38 @@ def relative_delay(J: np.ndarray, rtol: float = 1e-9) -> int:
         if np.max(np.abs(np.diagonal(J, -m))) > rtol * scale:
             return m
     return n
+
+
+def rms_from_sample_m(r_m, x_m, first: int) -> np.ndarray:
+    """RMS of ``x - r`` over samples ``first`` to ``N - 1`` (m), per row of ``x_m`` ((S, N) m)."""
+    e = np.atleast_2d(np.asarray(x_m, float))[:, int(first):] - np.asarray(r_m, float)[int(first):]
+    return np.sqrt(np.mean(e ** 2, axis=1))
+
+
+def causal_floor_rms_m(r_m, shift: int) -> float:
+    """The whole-horizon RMS (m) that no input can go below: the samples ``0 .. shift - 1``
+    before the first command acts keep ``x = 0``, so they contribute ``r`` itself."""
+    r = np.asarray(r_m, float)
+    return float(np.sqrt(np.sum(r[:int(shift)] ** 2) / r.size))
+
+
+#: dense N x N matrices the design holds at once besides one per scenario (the design model's,
+#: the learning filter, H^-1 of a constrained step, the Q filters, temporaries of the solves)
+DESIGN_MATRICES = 10
+#: the share of the machine's physical memory the lifted design may take
+MEMORY_SHARE = 0.6
+
+
+def lifted_design_bytes(n_samples: int, n_scenarios: int) -> int:
+    """Memory the lifted design of a trial of ``n_samples`` over ``n_scenarios`` takes, bytes."""
+    return 8 * int(n_samples) ** 2 * (int(n_scenarios) + DESIGN_MATRICES)
+
+
+def physical_memory_bytes() -> int | None:
+    """The machine's physical memory, bytes (None where the OS does not say)."""
+    import os
+
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return None

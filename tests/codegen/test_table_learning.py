@@ -20,7 +20,8 @@ from studio.codegen.table_learning import (DSK6713_SDRAM_BYTES, TableLearnerC, T
                                            check_learning_size)
 from studio.controllers.registry import with_table_feedforward
 from studio.learning.ilc import (MAX_ILC_SAMPLES, ILCDesign, design_jacobian, learning_filter,
-                                 q_filter_matrix, run_ilc, trial_seed, write_trials)
+                                 q_filter_matrix, run_ilc, trial_seed)
+from studio.learning.trial_files import write_trials
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from studio.errors import DesignError
-from studio.learning import ilc as ilc_module
+from studio.learning import lifted as lifted_module
 from studio.learning.constrained import box_step, normal_inverse
 from studio.learning.ilc import run_ilc
 from studio.problem import parse_problem
@@ -90,6 +90,6 @@ def test_ilc_within_the_range_reaches_each_scenarios_own_optimum():
 
 def test_a_trial_too_large_for_the_memory_is_refused(monkeypatch):
     prob = _fast_clip()
-    monkeypatch.setattr(ilc_module, "_physical_memory_bytes", lambda: 10 ** 7)
+    monkeypatch.setattr(lifted_module, "physical_memory_bytes", lambda: 10 ** 7)
     with pytest.raises(DesignError, match="GB of dense lifted matrices"):
         run_ilc(prob, "ff", trials=1, scenarios=[{}])

@@ -11,7 +11,8 @@ import pytest
 from studio.controllers.registry import with_table_feedforward
 from studio.learning.ilc import (ILCDesign, _contraction, causal_floor_rms_m, design_ilc,
                                  learning_filter,
-                                 q_filter_matrix, run_ilc, write_trials)
+                                 q_filter_matrix, run_ilc)
+from studio.learning.trial_files import write_trials
 from studio.learning.lifted import lifted_jacobian, relative_delay
 from studio.problem import parse_problem
 from studio.simulate import (ClosedLoop, IOChain, control_context, noise_sequences,
