@@ -378,6 +378,14 @@ def _learning(doc, results, series):
             f"{_nm(ilc['causal_floor_rms_m'])} nm RMS over the horizon on this reference.  Over "
             f"the samples from {m} on, where learning acts, the last trial's worst RMS is "
             f"{_nm(ilc['reachable_worst_rms_m'])} nm (`ilc.reachable_rms_m_per_trial`)."))
+    if ilc.get("bounded_steps"):
+        lo, hi = ilc["voltage_range_V"]
+        doc.add(Paragraph(
+            f"{len(ilc['bounded_steps'])} updates (trial and scenario in "
+            f"`ilc.bounded_steps`) would have taken a table out of the actuator's range "
+            f"[{fmt(lo, 4)}, {fmt(hi, 4)}] V; each was solved within it (the norm-optimal step "
+            f"as a box-constrained QP), so the tables learn to anticipate the clipped corners "
+            f"instead of asking for a voltage the actuator cannot give."))
     labels = ["0 (nominal)"] + [str(i) for i in range(1, len(rms[0]))]
     doc.add(Figure("ilc_convergence", F.learning_convergence(
         rms, labels, "Iterative learning: RMS error per trial"),
