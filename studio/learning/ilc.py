@@ -54,15 +54,27 @@ RHOS = (1e-6, 1e-4, 1e-2)
 
 
 def q_filter_matrix(n: int, cutoff: float | None) -> np.ndarray:
-    """The lifted zero-phase low-pass ``Q`` (n x n): a second-order Butterworth run forwards and
-    backwards (``scipy.signal.filtfilt``, odd extension at the ends) at ``cutoff`` times the
-    Nyquist frequency; the identity for None."""
+    """The lifted zero-phase low-pass ``Q`` (n x n) at ``cutoff`` times the Nyquist frequency;
+    the identity for None.
+
+    The squared magnitude of a second-order Butterworth applied in the orthonormal DCT-II basis:
+    ``Q = C^T diag(|H(w_k)|^2) C``, ``w_k = pi k / n``.  That is the forward-backward filter on
+    the signal's even extension (no lag, no loss below the cutoff, the ends mirrored), and ``Q``
+    is symmetric with ``||Q||_2 = max |H|^2 <= 1``: a robustness filter must not amplify
+    anything, or the contraction ``||Q (I - gamma L J)||_2`` the design requires could never go
+    below 1.  (``scipy.signal.filtfilt``'s odd-extension padding has a norm up to 1.15 at these
+    cutoffs; running the filter from rest attenuates the first samples, where a scan from rest
+    needs its correction.)
+    """
     if cutoff is None:
         return np.eye(n)
-    from scipy.signal import butter, filtfilt
+    from scipy.fft import dct, idct
+    from scipy.signal import butter, freqz
 
     b, a = butter(2, cutoff)
-    return filtfilt(b, a, np.eye(n), axis=0, padlen=min(n - 1, 3 * max(len(a), len(b))))
+    _, h = freqz(b, a, worN=np.pi * np.arange(n) / n)
+    gain = np.abs(h) ** 2
+    return idct(gain[:, None] * dct(np.eye(n), norm="ortho", axis=0), norm="ortho", axis=0)
 
 
 def learning_filter(J: np.ndarray, rho_rel: float) -> np.ndarray:

@@ -76,6 +76,11 @@ def test_q_filter_is_zero_phase_low_pass():
     mid = slice(50, 350)
     np.testing.assert_allclose((Q @ slow)[mid], slow[mid], atol=2e-3)   # no lag, no loss
     assert np.max(np.abs((Q @ fast)[mid])) < 1e-2
+    # a robustness filter amplifies nothing: symmetric, 2-norm at most 1 (every cutoff tried)
+    for c in (0.8, 0.6, 0.4, 0.25):
+        Qc = q_filter_matrix(n, c)
+        np.testing.assert_allclose(Qc, Qc.T, atol=1e-15)
+        assert np.linalg.norm(Qc, 2) <= 1 + 1e-12
 
 
 def test_design_is_monotonic_on_every_scenario_and_learning_converges(scan, tmp_path):
