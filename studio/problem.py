@@ -143,16 +143,21 @@ class Problem:
     flow: dict = field(default_factory=dict)
     #: creep of the design model (``[creep]``; empty: none)
     creep_params: dict = field(default_factory=dict)
+    #: structural mode of the design model (``[mode]``; empty: none)
+    mode_params: dict = field(default_factory=dict)
     #: the stage the loop runs on (``[truth]``); None: the design model
     truth: StageSpec | None = None
     #: how to address a PI controller (``[device]``, :mod:`studio.device.spec`); None: not given
     device: DeviceSpec | None = None
+    #: the design-side uncertainty (``[design_variation]``); None: ``[variation]``'s parameters
+    #: that the design model has, with the same widths (:meth:`design_view`)
+    design_variation: VariationSpec | None = None
 
     # -- the design model and the truth ---------------------------------------------------
     def design_stage(self) -> StageSpec:
         """The model the controllers are designed on (``[plant]``, ``[hysteresis]``, ``[creep]``)."""
         return StageSpec(self.linear, self.hysteresis_model, dict(self.hysteresis_params),
-                         dict(self.creep_params), {})
+                         dict(self.creep_params), dict(self.mode_params))
 
     def truth_stage(self) -> StageSpec:
         """The stage the loop runs on: ``[truth]``, else the design model."""
@@ -186,13 +191,49 @@ class Problem:
     def truth_params(self) -> dict:
         return self.truth_stage().params()
 
+    def design_variation_spec(self) -> VariationSpec:
+        """The uncertainty the design sees, on the design model's parameters.
+
+        ``[design_variation]`` when the problem gives it; otherwise ``[variation]`` restricted
+        to the parameters the design model has (a truth-only parameter, the Bouc-Wen strength of
+        a truth whose design model is Dahl, say, is not the design's to vary), with the same
+        relative widths and design."""
+        if self.design_variation is not None:
+            return self.design_variation
+        v = self.variation
+        have = self.design_stage().params()
+        widths = (list(v.relative) if isinstance(v.relative, (list, tuple))
+                  else [v.relative] * len(v.parameters))
+        keep = [(p, w) for p, w in zip(v.parameters, widths) if PLANT_KEYS.get(p, p) in have]
+        rel = (tuple(w for _, w in keep) if isinstance(v.relative, (list, tuple))
+               else v.relative)
+        return dataclasses.replace(v, parameters=tuple(p for p, _ in keep), relative=rel)
+
+    def design_view(self) -> "Problem":
+        """The problem as a design step sees it: the loop's plant is the design model and the
+        scenarios are the design-side uncertainty (:meth:`design_variation_spec`) around it.
+
+        Every design step (the tuner's objective and margins, rc's ranking, the ILC law and its
+        certificate, the optimal feedforward, IMC's internal model) runs on this view, so that no
+        design reads ``[truth]``; the truth produces records, trials and the reported metrics
+        only.  The view keeps the problem's name, path and hash (a design's files name the
+        problem it was made for)."""
+        return dataclasses.replace(self, truth=None, variation=self.design_variation_spec(),
+                                   design_variation=None)
+
+    @property
+    def is_design_view(self) -> bool:
+        """Whether this problem's loop runs on its design model (no distinct truth)."""
+        return not self.has_truth
+
     def with_design(self, values: dict) -> "Problem":
         """This problem with the design model's parameter values replaced (an identified
         model, say); the truth stays the stage it was."""
         stage = self.design_stage().with_params(values)
         return dataclasses.replace(self, linear=stage.linear,
                                    hysteresis_params=stage.hysteresis_params,
-                                   creep_params=stage.creep_params, truth=self.truth_stage())
+                                   creep_params=stage.creep_params,
+                                   mode_params=stage.mode_params, truth=self.truth_stage())
 
     def time_s(self) -> np.ndarray:
         n = int(round(self.reference.duration_s / self.Ts_s))
@@ -245,7 +286,7 @@ class Problem:
         d = dataclasses.asdict(self)
         d["linear"] = self.linear.as_dict()
         # keys of a model that has none keep the dict of a problem file without them
-        for key in ("creep_params", "truth", "device"):
+        for key in ("creep_params", "mode_params", "truth", "device", "design_variation"):
             if not d[key]:
                 del d[key]
         if self.truth is not None:
@@ -318,9 +359,9 @@ def _number(section, key, path, prefix, positive=True, allow_zero=False):
 
 def parse_problem(data: dict, path: str = "<problem>", sha256: str = "") -> Problem:
     """Validate a parsed TOML document; see :func:`load_problem`."""
-    allowed = {"name", "description", "seed", "plant", "hysteresis", "creep", "truth",
-               "reference", "control", "actuator", "sensor", "variation", "simulation",
-               "identification", "flow", "device"}
+    allowed = {"name", "description", "seed", "plant", "hysteresis", "creep", "mode", "truth",
+               "reference", "control", "actuator", "sensor", "variation", "design_variation",
+               "simulation", "identification", "flow", "device"}
     for key in data:
         if key not in allowed:
             raise _err(path, key, f"unknown top-level key; allowed: {sorted(allowed)}")
@@ -340,7 +381,8 @@ def parse_problem(data: dict, path: str = "<problem>", sha256: str = "") -> Prob
     if not isinstance(description, str):
         raise _err(path, "description", f"expected a string, got {description!r}")
 
-    design = parse_stage(data["plant"], data.get("hysteresis"), data.get("creep"), path)
+    design = parse_stage(data["plant"], data.get("hysteresis"), data.get("creep"), path,
+                         mode=data.get("mode"))
     lin, model, hparams = design.linear, design.hysteresis_model, design.hysteresis_params
     truth = parse_truth(data["truth"], design, path) if "truth" in data else None
     truth_names = (truth or design).plant().param_names
@@ -391,10 +433,9 @@ def parse_problem(data: dict, path: str = "<problem>", sha256: str = "") -> Prob
         raise _err(path, "sensor.delay_samples", "must be >= 0")
 
     variation = _variation(data.get("variation", {}), path, truth_names)
-    if variation.design not in ("corners", "grid", "montecarlo"):
-        raise _err(path, "variation.design", "choose corners, grid or montecarlo")
-    if variation.grid_points < 2 or variation.n_samples < 1:
-        raise _err(path, "variation.grid_points", "need grid_points >= 2 and n_samples >= 1")
+    design_variation = (_variation(data["design_variation"], path, design.plant().param_names,
+                                   "design_variation")
+                        if "design_variation" in data else None)
 
     simulation = _take(data.get("simulation", {}), SimulationSpec, path, "simulation")
     if simulation.integrator not in ("exp", "rk4"):
@@ -421,43 +462,50 @@ def parse_problem(data: dict, path: str = "<problem>", sha256: str = "") -> Prob
                       hysteresis_params=hparams, reference=reference, Ts_s=Ts,
                       actuator=actuator, sensor=sensor, variation=variation, simulation=simulation,
                       identification=ident, flow=_flow_section(data, path),
-                      creep_params=design.creep_params, truth=truth,
+                      creep_params=design.creep_params, mode_params=design.mode_params,
+                      truth=truth,
                       device=None if "device" not in data else parse_device(
                           data["device"], path, period_s=Ts, u_min_V=actuator.u_min_V,
-                          u_max_V=actuator.u_max_V))
+                          u_max_V=actuator.u_max_V),
+                      design_variation=design_variation)
     from studio.problem_checks import check_problem
 
     check_problem(problem)
     return problem
 
 
-def _variation(section, path, names: list[str]) -> VariationSpec:
+def _variation(section, path, names: list[str], prefix: str = "variation") -> VariationSpec:
     """``[variation]``: parameters of the truth (problem-file keys of ``[plant]`` or parameter
-    names), one relative width for all or one per parameter."""
+    names), one relative width for all or one per parameter; ``[design_variation]``, with
+    ``prefix="design_variation"``, the same of the design model."""
     if not isinstance(section, dict):
-        raise _err(path, "variation", "[variation] must be a table")
+        raise _err(path, prefix, f"[{prefix}] must be a table")
     rel = section.get("relative", VariationSpec.relative)
     rest = {k: v for k, v in section.items() if k != "relative"}
-    variation = _take(rest, VariationSpec, path, "variation")
+    variation = _take(rest, VariationSpec, path, prefix)
     allowed = list(PLANT_KEYS) + names[4:]
     for p in variation.parameters:
         if p not in PLANT_KEYS and p not in names:
-            raise _err(path, "variation.parameters",
+            raise _err(path, f"{prefix}.parameters",
                        f"unknown parameter {p!r}; choose from {allowed}")
     if isinstance(rel, list):
         if len(rel) != len(variation.parameters) or any(
                 isinstance(w, bool) or not isinstance(w, (int, float)) for w in rel):
-            raise _err(path, "variation.relative", "expected a number, or one number per "
+            raise _err(path, f"{prefix}.relative", "expected a number, or one number per "
                        f"parameter ({len(variation.parameters)})")
         widths = [float(w) for w in rel]
         rel = tuple(widths)
     elif isinstance(rel, bool) or not isinstance(rel, (int, float)):
-        raise _err(path, "variation.relative", f"expected a number, got {rel!r}")
+        raise _err(path, f"{prefix}.relative", f"expected a number, got {rel!r}")
     else:
         rel = float(rel)
         widths = [rel]
     if not all(math.isfinite(w) and 0 <= w < 1 for w in widths):
-        raise _err(path, "variation.relative", "must be in [0, 1)")
+        raise _err(path, f"{prefix}.relative", "must be in [0, 1)")
+    if variation.design not in ("corners", "grid", "montecarlo"):
+        raise _err(path, f"{prefix}.design", "choose corners, grid or montecarlo")
+    if variation.grid_points < 2 or variation.n_samples < 1:
+        raise _err(path, f"{prefix}.grid_points", "need grid_points >= 2 and n_samples >= 1")
     return dataclasses.replace(variation, relative=rel)
 
 

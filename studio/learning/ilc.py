@@ -33,6 +33,8 @@ from studio.controllers.registry import TABLE_HOSTS, with_table_feedforward
 from studio.controllers.table import table_samples
 from studio.errors import DesignError
 from studio.learning.constrained import box_step, normal_inverse
+from studio.learning.filters import _contraction, learning_filter, q_filter_matrix
+from studio.learning.guard import GUARD_BACKOFF, GUARD_GROWTH, TrialGuard
 from studio.learning import lifted
 from studio.learning.lifted import (MEMORY_SHARE, causal_floor_rms_m, lifted_design_bytes,
                                     lifted_jacobian, relative_delay, rms_from_sample_m)
@@ -40,7 +42,7 @@ from studio.learning.lifted import (MEMORY_SHARE, causal_floor_rms_m, lifted_des
 __all__ = ["ILCDesign", "ILCResult", "design_ilc", "run_ilc", "q_filter_matrix",
            "learning_filter", "learning_operators", "design_jacobian", "MAX_ILC_SAMPLES",
            "rms_from_sample_m", "causal_floor_rms_m", "lifted_design_bytes",
-           "GAINS", "Q_CUTOFFS", "RHOS"]
+           "GAINS", "Q_CUTOFFS", "RHOS", "GUARD_GROWTH", "GUARD_BACKOFF"]
 
 #: the longest trial whose learning matrices are exported to C (dense (N - m)^2 matrices on the
 #: DSP: 5000 samples, 100 MB in float); the design in Python is bounded by memory instead
@@ -51,47 +53,6 @@ GAINS = (1.0, 0.8, 0.6, 0.4)
 Q_CUTOFFS = (None, 0.8, 0.6, 0.4, 0.25)
 #: regularisations of the learning filter, relative to ``||J||_2^2``
 RHOS = (1e-6, 1e-4, 1e-2)
-
-
-def q_filter_matrix(n: int, cutoff: float | None) -> np.ndarray:
-    """The lifted zero-phase low-pass ``Q`` (n x n) at ``cutoff`` times the Nyquist frequency;
-    the identity for None.
-
-    The squared magnitude of a second-order Butterworth applied in the orthonormal DCT-II basis:
-    ``Q = C^T diag(|H(w_k)|^2) C``, ``w_k = pi k / n``.  That is the forward-backward filter on
-    the signal's even extension (no lag, no loss below the cutoff, the ends mirrored), and ``Q``
-    is symmetric with ``||Q||_2 = max |H|^2 <= 1``: a robustness filter must not amplify
-    anything, or the contraction ``||Q (I - gamma L J)||_2`` the design requires could never go
-    below 1.  (``scipy.signal.filtfilt``'s odd-extension padding has a norm up to 1.15 at these
-    cutoffs; running the filter from rest attenuates the first samples, where a scan from rest
-    needs its correction.)
-    """
-    if cutoff is None:
-        return np.eye(n)
-    from scipy.fft import dct, idct
-    from scipy.signal import butter, freqz
-
-    b, a = butter(2, cutoff)
-    _, h = freqz(b, a, worN=np.pi * np.arange(n) / n)
-    gain = np.abs(h) ** 2
-    return idct(gain[:, None] * dct(np.eye(n), norm="ortho", axis=0), norm="ortho", axis=0)
-
-
-def learning_filter(J: np.ndarray, rho_rel: float) -> np.ndarray:
-    """Norm-optimal ``L = (J^T J + rho I)^{-1} J^T``, ``rho = rho_rel ||J||_2^2``."""
-    s = np.linalg.norm(J, 2)
-    return np.linalg.solve(J.T @ J + rho_rel * s * s * np.eye(J.shape[1]), J.T)
-
-
-def _contraction(Q: np.ndarray, gain: float, L: np.ndarray, J: np.ndarray) -> float:
-    """``||Q (I - gain L J)||_2`` by Lanczos (scipy ``svds``) on the operator, never formed."""
-    from scipy.sparse.linalg import LinearOperator, svds
-
-    n = Q.shape[0]
-    op = LinearOperator((n, n), dtype=float,
-                        matvec=lambda x: Q @ (x - gain * (L @ (J @ x))),
-                        rmatvec=lambda x: (lambda z: z - gain * (J.T @ (L.T @ z)))(Q.T @ x))
-    return float(svds(op, k=1, return_singular_vectors=False, random_state=0, tol=1e-6)[0])
 
 
 @dataclass
@@ -127,9 +88,15 @@ class ILCDesign:
     contraction: list = field(default_factory=list)
     predicted_rms_m: list = field(default_factory=list)
     candidates: list = field(default_factory=list)
+    #: what the law was certified on: the design model, its uncertainty set and the number of
+    #: design scenarios (:func:`studio.tune.result.design_record`); never the truth
+    certified_on: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
-        return dict(self.__dict__)
+        d = dict(self.__dict__)
+        if not self.certified_on:
+            del d["certified_on"]
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "ILCDesign":
@@ -150,7 +117,8 @@ class ILCDesign:
         if not 0 < out["gain"] <= 2 or out["rho_rel"] <= 0 or out["shift"] < 0:
             raise ValueError("design: need 0 < gain <= 2, rho_rel > 0 and shift >= 0")
         return cls(contraction=list(d.get("contraction", [])),
-                   predicted_rms_m=list(d.get("predicted_rms_m", [])), candidates=[], **out)
+                   predicted_rms_m=list(d.get("predicted_rms_m", [])), candidates=[],
+                   certified_on=dict(d.get("certified_on") or {}), **out)
 
 
 @dataclass
@@ -208,6 +176,10 @@ class ILCResult:
     reachable_rms_m: np.ndarray | None = None
     bounded_steps: list = field(default_factory=list)
     voltage_range_V: tuple | None = None
+    #: the trial-to-trial guard (:class:`studio.learning.guard.TrialGuard`): its settings and
+    #: back-offs (``trial`` whose measured error grew, ``scenario``, ``measured_rms_m``,
+    #: ``best_rms_m`` and the ``gain`` after it)
+    guard: dict = field(default_factory=dict)
 
     @property
     def worst_rms_m(self) -> float:
@@ -223,6 +195,8 @@ class ILCResult:
         if self.voltage_range_V is not None:
             out.update({"voltage_range_V": list(self.voltage_range_V),
                         "bounded_steps": list(self.bounded_steps)})
+        if self.guard:
+            out["guard"] = dict(self.guard)
         if self.reachable_rms_m is not None:
             out.update({"reachable_from_sample": int(self.design.shift),
                         "reachable_rms_m_per_trial": self.reachable_rms_m.tolist(),
@@ -353,9 +327,11 @@ def design_ilc(J_design: np.ndarray, J_scen: list, e0: list, trials: int, noise_
     J_design : numpy.ndarray, (N, N)
         The design model's lifted matrix (m/V).
     J_scen : list of numpy.ndarray
-        Every scenario's lifted matrix (m/V).
+        The lifted matrix (m/V) of every design scenario (the design model under its
+        uncertainty): the certificate must hold on each.
     e0 : list of numpy.ndarray
-        Every scenario's error ``r - x`` of the first trial (m).
+        The error ``r - x`` of every stage's first trial (m), measured: the prediction runs it
+        through the nominal design model.
     trials : int
         Trials the prediction runs.
     noise_rms_m : float
@@ -377,6 +353,9 @@ def design_ilc(J_design: np.ndarray, J_scen: list, e0: list, trials: int, noise_
     Jd = J_design[m:, :n - m]
     Js = [J[m:, :n - m] for J in J_scen]
     es = [np.asarray(e)[m:] for e in e0]
+    # the prediction runs every measured first-trial error through the nominal design model
+    # (the stage's own J is what no design has); the certificate is checked on every J_scen
+    Jp = [Jd] * len(es)
     rng = np.random.default_rng(seed)
     noise = rng.standard_normal((trials, n - m)) * noise_rms_m
     qs = {c: q_filter_matrix(n - m, c) for c in cutoffs}
@@ -384,8 +363,8 @@ def design_ilc(J_design: np.ndarray, J_scen: list, e0: list, trials: int, noise_
     cands = []
     for rho in rhos:
         L = learning_filter(Jd, rho)
-        pred = np.zeros((len(combos), len(Js)))
-        for si, (J, e) in enumerate(zip(Js, es)):
+        pred = np.zeros((len(combos), len(es)))
+        for si, (J, e) in enumerate(zip(Jp, es)):
             # every (Q, gain) at once: the lifted iteration of the module docstring from dv = 0
             dv = np.zeros((n - m, len(combos)))
             for j in range(trials):
@@ -415,8 +394,8 @@ def design_ilc(J_design: np.ndarray, J_scen: list, e0: list, trials: int, noise_
             break
     else:
         raise DesignError("no learning gain and Q filter converge monotonically on every "
-                          "scenario; narrow the [variation] or use a feedback controller under "
-                          "the table")
+                          "design scenario; narrow the design-side uncertainty ([variation] or "
+                          "[design_variation]) or use a feedback controller under the table")
     listed = [{k: v for k, v in c.items() if not k.startswith("_")} for c in cands]
     nyq = 0.5 / Ts_s
     return ILCDesign(gain=d["gain"], q_cutoff=d["q_cutoff"],
@@ -429,7 +408,7 @@ def run_ilc(problem, controller: str = "ff", params: dict | None = None, *, tria
             start: str = "inverse", start_table_V: np.ndarray | None = None,
             scenarios: list | None = None, seed: int | None = None, design: ILCDesign | None = None,
             progress=None, trial_runner=None, on_design=None, constrained: bool = True,
-            **options) -> ILCResult:
+            guard: bool = True, **options) -> ILCResult:
     """Learn each scenario's voltage table over ``trials`` trials.
 
     Parameters
@@ -468,6 +447,9 @@ def run_ilc(problem, controller: str = "ff", params: dict | None = None, *, tria
         norm-optimal step within the range (True, :func:`studio.learning.constrained.box_step`)
         or clip the updated table to it (False: the plain projection, which keeps asking for the
         voltage the actuator cannot give; for comparison).
+    guard : bool
+        Watch each stage's measured error trial to trial and back off when it grows
+        (:class:`studio.learning.guard.TrialGuard`; its back-offs are in the result).
     **options
         Structural options of the feedback controller (``filter_order=``...).
 
@@ -515,10 +497,19 @@ def run_ilc(problem, controller: str = "ff", params: dict | None = None, *, tria
         res = run(tables, seeds[0])
     Jd = design_jacobian(problem, host, tables[0], seeds[0])
     if design is None:
-        Js = _linearised(problem, host, problem.truth_plant(), scen, tables, seeds[0])
-        e0 = [res.r_m - res.x_m[i] for i in range(S)]
+        # certified on the design model under its uncertainty (the design view's scenarios),
+        # never on the truth: a user has the model and the trials, not the stage's J
+        from studio.tune.result import design_record
+
+        dview = problem.design_view()
+        dscen = dview.scenarios()
+        Js = [Jd] + _linearised(problem, host, problem.plant(), dscen[1:],
+                                np.broadcast_to(tables[0], (len(dscen) - 1, n)), seeds[0])
+        # measured first-trial errors (what the sensor shows: y, the DSP's view)
+        e0 = [res.r_m - res.y_m[i] for i in range(S)]
         design = design_ilc(Jd, Js, e0, int(trials), _noise_rms(problem), problem.Ts_s,
                             seed=base_seed, progress=progress)
+        design.certified_on = design_record(dview)
     if on_design is not None:
         on_design(design)
     if trial_runner is not None:   # one stage, elsewhere: its own first trial
@@ -535,10 +526,12 @@ def run_ilc(problem, controller: str = "ff", params: dict | None = None, *, tria
     dv = np.zeros((S, n - m))
     lo, hi = voltage_bounds(problem)
     Hinv, bounded = None, []
+    watch = TrialGuard(S, design.gain, m, enabled=guard)
     for j in range(1, int(trials) + 1):
         e = res.r_m[None, :] - res.y_m   # measured: what the controller sees
+        e, dv = watch.check(j - 1, e, dv, progress)
         step = e[:, m:] @ L.T
-        v_now = tables[:, :n - m]
+        v_now = v_start[:, :n - m] + dv
         out = (v_now + step > hi) | (v_now + step < lo)
         for i in np.flatnonzero(out.any(axis=1)):
             # the table would leave the voltage range: the norm-optimal step within it
@@ -549,7 +542,7 @@ def run_ilc(problem, controller: str = "ff", params: dict | None = None, *, tria
                 step[i], active = box_step(Hinv, step[i], lo - v_now[i], hi - v_now[i])
             bounded.append({"trial": j, "scenario": int(i), "samples_at_bound": active,
                             "constrained": bool(constrained)})
-        dv = (dv + design.gain * step) @ Q.T
+        dv = (dv + watch.gains[:, None] * step) @ Q.T
         tables = v_start.copy()
         tables[:, :n - m] += dv
         if bounded:   # the Q filter may round a clipped corner past the range
@@ -568,7 +561,7 @@ def run_ilc(problem, controller: str = "ff", params: dict | None = None, *, tria
                      last=res, seeds=seeds, scenarios=scen, start=start,
                      wall_s=time.perf_counter() - t0, start_V=v_start, dv_V=dv,
                      reachable_rms_m=np.array(reach), bounded_steps=bounded,
-                     voltage_range_V=(lo, hi))
+                     voltage_range_V=(lo, hi), guard=watch.to_dict())
 
 
 def applied_table(problem, u_applied_V) -> np.ndarray:

@@ -1,7 +1,7 @@
 """A complete stage model: the linear part, the hysteresis, creep and a structural mode.
 
-A problem holds two of them: the *design model* (``[plant]``, ``[hysteresis]``, ``[creep]``),
-which the controllers are designed on, and the *truth* (``[truth]``), the stage the loop runs
+A problem holds two of them: the *design model* (``[plant]``, ``[hysteresis]``, ``[creep]``,
+``[mode]``), which the controllers are designed on, and the *truth* (``[truth]``), the stage the loop runs
 on.  Without ``[truth]`` the truth is the design model.  :func:`parse_stage` reads either from a
 problem file and raises a one-line :class:`~studio.errors.ProblemError` naming the key.
 
@@ -13,12 +13,12 @@ Problem-file sections of a stage (keys with units; the truth's are under ``[trut
     [creep]       model = "modes": gains = [...] (fractions of the static displacement),
                                    time_constants_s = [...]
                   model = "logarithmic": gamma_per_decade, t0_s, decades (eq. 1 of the thesis)
-    [truth.mode]  frequency_Hz, damping_ratio: a structural mode between the actuator and the
-                  measured position (truth only)
+    [mode]        frequency_Hz, damping_ratio: a structural mode between the actuator and the
+                  measured position (optional; the truth's is ``[truth.mode]``)
 
 In ``[truth]`` every ``[plant]`` key is optional (unset ones are the design model's); a
-``[truth.hysteresis]`` table replaces the design's hysteresis model as a whole, and so does
-``[truth.creep]``.
+``[truth.hysteresis]`` table replaces the design's hysteresis model as a whole, and so do
+``[truth.creep]`` and ``[truth.mode]``; without them the truth has the design's creep and mode.
 """
 
 from __future__ import annotations
@@ -195,7 +195,28 @@ def parse_creep(section: dict, path: str, prefix: str = "creep") -> dict:
 
 
 def parse_mode(section: dict, path: str, prefix: str = "truth.mode") -> dict:
-    """The parameters of a structural mode table (``frequency_Hz``, ``damping_ratio``)."""
+    """The parameters of a structural mode table (``frequency_Hz``, ``damping_ratio``).
+
+    Parameters
+    ----------
+    section : dict
+        The table: ``frequency_Hz`` (Hz, > 0) and ``damping_ratio`` (> 0).
+    path : str
+        The problem file, named in errors.
+    prefix : str
+        The table's name in errors (``"mode"`` for the design model's, ``"truth.mode"``).
+
+    Returns
+    -------
+    dict
+        ``{"mode_frequency_Hz": ..., "mode_damping_ratio": ...}``.
+
+    Raises
+    ------
+    ProblemError
+        One line naming ``<prefix>.<key>``: an unknown or missing key, a value that is not a
+        finite number > 0.
+    """
     section = _table(section, path, prefix)
     for key in section:
         if key not in ("frequency_Hz", "damping_ratio"):
@@ -205,8 +226,21 @@ def parse_mode(section: dict, path: str, prefix: str = "truth.mode") -> dict:
             "mode_damping_ratio": _num(section, "damping_ratio", path, prefix, positive=True)}
 
 
-def parse_stage(plant: dict, hysteresis: dict | None, creep: dict | None, path: str) -> StageSpec:
-    """The design model of a problem file: ``[plant]``, ``[hysteresis]``, ``[creep]``."""
+def parse_stage(plant: dict, hysteresis: dict | None, creep: dict | None, path: str,
+                mode: dict | None = None) -> StageSpec:
+    """The design model of a problem file: ``[plant]``, ``[hysteresis]``, ``[creep]``, ``[mode]``.
+
+    Parameters
+    ----------
+    plant, hysteresis, creep, mode : dict or None
+        The tables (``plant`` required; None: no hysteresis, creep or structural mode).
+    path : str
+        The problem file, named in errors.
+
+    Returns
+    -------
+    StageSpec
+    """
     plant = _table(plant, path, "plant")
     for key in plant:
         if key not in PLANT_KEYS:
@@ -216,7 +250,8 @@ def parse_stage(plant: dict, hysteresis: dict | None, creep: dict | None, path: 
     model, hparams = parse_hysteresis(hysteresis if hysteresis is not None else {"model": "none"},
                                       path)
     cparams = parse_creep(creep, path) if creep is not None else {}
-    return StageSpec(lin, model, hparams, cparams, {})
+    mparams = parse_mode(mode, path, "mode") if mode is not None else {}
+    return StageSpec(lin, model, hparams, cparams, mparams)
 
 
 def parse_truth(section: dict, design: StageSpec, path: str) -> StageSpec:
@@ -236,5 +271,7 @@ def parse_truth(section: dict, design: StageSpec, path: str) -> StageSpec:
     cparams = dict(design.creep_params)
     if "creep" in section:
         cparams = parse_creep(section["creep"], path, "truth.creep")
-    mparams = parse_mode(section["mode"], path) if "mode" in section else {}
+    mparams = dict(design.mode_params)
+    if "mode" in section:
+        mparams = parse_mode(section["mode"], path, "truth.mode")
     return StageSpec(LinearParams(**lin), model, hparams, cparams, mparams)

@@ -324,7 +324,9 @@ def _last_period_rows(results, c, series) -> list:
              f"{_nm(last[0])} / {_nm(last[1])} nm (the last {n} samples of the two series)")]
     rc = (c["tune"].get("extra") or {}).get("rc") or {}
     if rc.get("steady_periods"):
-        rows.append(("steady state (tuning)",
+        on = (", on the design model" if results["problem"].get("models", {}).get(
+            "truth", {}).get("given") else "")
+        rows.append((f"steady state (tuning{on})",
                      f"worst / nominal over the scenarios {_nm(rc['worst_last_period_rms_m'])} / "
                      f"{_nm(rc['nominal_last_period_rms_m'])} nm in the last of "
                      f"{rc['steady_periods']} periods of the reference extended until "

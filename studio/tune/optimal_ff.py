@@ -334,8 +334,8 @@ def optimal_feedforward(problem, *, scenarios: list[dict] | None = None, objecti
     ----------
     problem : studio.problem.Problem
     scenarios : list of dict, optional
-        Plant-parameter overrides per scenario (default ``problem.scenarios()``; ``[{}]`` for
-        the nominal model alone).
+        Design-model parameter overrides per scenario (default the design-side uncertainty,
+        ``problem.design_view().scenarios()``; ``[{}]`` for the nominal model alone).
     objective : {"worst", "mean"}
         The largest RMS over the scenarios (epigraph form) or their mean squared error.
     plant : studio.models.plant.Plant, optional
@@ -371,7 +371,9 @@ def optimal_feedforward(problem, *, scenarios: list[dict] | None = None, objecti
         raise StudioError(f"optimal feedforward: unknown hessian '{hessian}'; use one of "
                           f"{list(HESSIANS)}")
     plant = plant or problem.plant()
-    scen = list(problem.scenarios() if scenarios is None else scenarios) or [{}]
+    # the design-side uncertainty by default: overrides of the truth's scenarios applied to the
+    # design model would hand the design the truth's values
+    scen = list(problem.design_view().scenarios() if scenarios is None else scenarios) or [{}]
     t = problem.time_s()
     r = problem.reference_m(t)
     d = int(problem.sensor.delay_samples)

@@ -153,7 +153,7 @@ def tune_repetitive(problem, *, base: str | None = None, base_options: dict | No
     from studio.controllers.repetitive import tune_rc
     from studio.progress import bar as progress_bar
     from studio.tune.executor import InProcessExecutor
-    from studio.tune.result import TuneResult
+    from studio.tune.result import TuneResult, design_record
 
     t0 = time.perf_counter()
     require_periodic(problem)
@@ -161,10 +161,13 @@ def tune_repetitive(problem, *, base: str | None = None, base_options: dict | No
         raise DesignError(f"rc is tuned for the worst scenario's last period; objective "
                           f"{objective!r} does not apply (use 'worst')")
     scenarios = problem.scenarios()
+    # the grid is ranked on the design model and its uncertainty; the truth's scenarios only
+    # evaluate the chosen controller
+    design = problem.design_view()
     base_ctrl = _base(problem, base, base_options)
     with progress_bar("tuning rc (grid of gain, lead and Q filter)", None, enabled=progress):
         try:
-            tuned = tune_rc(problem, base_ctrl, scenarios=scenarios, **(grid or {}))
+            tuned = tune_rc(design, base_ctrl, scenarios=design.scenarios(), **(grid or {}))
         except DesignError as exc:
             _unstable_base(problem, base_ctrl, base)
             raise exc from None
@@ -191,4 +194,6 @@ def tune_repetitive(problem, *, base: str | None = None, base_options: dict | No
         message=(f"grid over gain, lead and Q sections: {n_cand} stable candidates simulated, "
                  f"lead {options.get('lead_samples')} samples, {options.get('q_sections')} Q "
                  f"sections, small-gain factor {stability.get('max_factor', float('nan')):.4g}"),
-        extra={"rc": rc_summary(tuned, controller)})
+        extra={"rc": rc_summary(tuned, controller)},
+        design={**design_record(design), "rms_m": tuned.get("nominal_rms_m"),
+                "worst_rms_m": tuned.get("worst_rms_m")})

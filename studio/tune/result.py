@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
 
-__all__ = ["MAX_SATURATION_FRACTION", "TuneResult"]
+__all__ = ["MAX_SATURATION_FRACTION", "TuneResult", "design_record"]
 
 #: the fraction of samples at a voltage limit a tuned design may have (reported constraint)
 MAX_SATURATION_FRACTION = 0.02
@@ -47,6 +47,9 @@ class TuneResult:
     feedforward: str = "inverse"
     #: what a controller's own tuner adds (``rc``: its stability factors, Q filter, memory)
     extra: dict = field(default_factory=dict)
+    #: what the design saw (:func:`design_record`): the design model, its uncertainty set and
+    #: the design objective's RMS there (m); every other error above is the truth's
+    design: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -54,6 +57,8 @@ class TuneResult:
             del d["feedforward"]
         if not self.extra:
             del d["extra"]
+        if not self.design:
+            del d["design"]
         return d
 
     def summary(self) -> dict:
@@ -68,4 +73,30 @@ class TuneResult:
             d["feedforward"] = self.feedforward
         if self.extra:
             d["extra"] = self.extra
+        if self.design:
+            d["design"] = self.design
         return d
+
+
+def design_record(design_problem, rms_m=None) -> dict:
+    """What a design step saw: the design model, the uncertainty set it was designed over and,
+    when given, the design objective's full-horizon RMS per design scenario (m).
+
+    Parameters
+    ----------
+    design_problem : studio.problem.Problem
+        The design view (:meth:`studio.problem.Problem.design_view`).
+    rms_m : sequence of float, optional
+        RMS of the designed loop on the design model, per design scenario (nominal first), m.
+    """
+    v = design_problem.variation
+    d = {"model": design_problem.design_stage().describe(),
+         "uncertainty": {"parameters": list(v.parameters),
+                         "relative": (list(v.relative) if isinstance(v.relative, (list, tuple))
+                                      else v.relative),
+                         "design": v.design},
+         "n_scenarios": len(design_problem.scenarios())}
+    if rms_m is not None:
+        rms = [float(x) for x in rms_m]
+        d.update({"rms_m": rms[0], "worst_rms_m": max(rms), "scenario_rms_m": rms})
+    return d

@@ -27,7 +27,7 @@ from studio.controllers.registry import (FILTER_ORDER, FILTER_SHAPE, TABLE_HOSTS
 from studio.errors import DesignError, SolverError
 from studio.progress import bar as progress_bar
 from studio.tune.objective import Scaling, TuningObjective, aggregate
-from studio.tune.result import MAX_SATURATION_FRACTION, TuneResult
+from studio.tune.result import MAX_SATURATION_FRACTION, TuneResult, design_record
 
 #: reported constraints (defaults; a tuning run states the values it used)
 MIN_GAIN_MARGIN_DB = 6.0
@@ -228,6 +228,12 @@ def _pso(obj: TuningObjective, z0, objective: str, max_iter: int, seed, history,
     return res.x, bool(res.converged), res.message
 
 
+def _design_cost(result: TuneResult, objective: str) -> float:
+    """The design objective of a tuned result on the design model and its uncertainty (m)."""
+    rms = result.design["scenario_rms_m"]
+    return float(np.max(rms) if objective == "worst" else np.mean(rms))
+
+
 def tune(problem, name: str, *, filter_order: int | None = None, filter_type: str | None = None,
          objective: str = "worst",
          optimizer: str = "gradient", seed: int | None = None, horizon_s: float | None = None,
@@ -310,7 +316,8 @@ def tune(problem, name: str, *, filter_order: int | None = None, filter_type: st
                      optimizer=optimizer,
                      seed=seed, horizon_s=horizon_s, max_iter=max_iter, executor=executor,
                      progress=progress, jit=jit, feedforward=feedforward, table_V=table_V)
-            if best is None or r.worst_rms_m < best.worst_rms_m:
+            # chosen by the design objective on the design model, never by the truth's RMS
+            if best is None or _design_cost(r, objective) < _design_cost(best, objective):
                 best = r
         best.message += f" (filter order chosen by enumeration over {orders})"
         return best
@@ -365,6 +372,9 @@ def tune_factory(problem, factory, name: str, options: dict, *, objective: str =
     controller = factory()
     bounds = controller.tunable()
     history: list = []
+    # the design sees the design model and its uncertainty; the truth's scenarios only
+    # evaluate the tuned design (the reported metrics)
+    design = problem.design_view()
     scenarios = problem.scenarios()
     seed = problem.seed if seed is None else seed
     evaluations = 0
@@ -372,7 +382,7 @@ def tune_factory(problem, factory, name: str, options: dict, *, objective: str =
     margin_memo: dict = {}
     if bounds:
         scaling = Scaling.from_bounds(bounds)
-        obj = TuningObjective(problem, controller, scaling, scenarios,
+        obj = TuningObjective(design, controller, scaling, design.scenarios(),
                               horizon_s=horizon_s or default_horizon_s(problem), jit=jit, seed=seed,
                               table_V=table_V)
         z0 = scaling.to_z(controller.params)
@@ -398,6 +408,9 @@ def tune_factory(problem, factory, name: str, options: dict, *, objective: str =
     with progress_bar(f"evaluating {name} over {len(scenarios)} scenarios", None,
                       enabled=progress):
         ev = evaluate(problem, controller, scenarios, executor, table_V=table_V)
+        ev_design = (ev if not problem.has_truth and design.scenarios() == scenarios
+                     else evaluate(design, controller, design.scenarios(), executor,
+                                   table_V=table_V))
     margins = _margins(problem, controller, margin_memo)
     cons = {"max_saturation_fraction": MAX_SATURATION_FRACTION,
             "saturation_ok": ev["saturation_fraction"] <= MAX_SATURATION_FRACTION}
@@ -416,4 +429,5 @@ def tune_factory(problem, factory, name: str, options: dict, *, objective: str =
         scenario_rms_m=list(rms), scenario_pp_m=list(ev["pp_m"]), u_min_V=ev["u_min_V"],
         u_max_V=ev["u_max_V"], saturation_fraction=ev["saturation_fraction"], margins=margins,
         constraints=cons, evaluations=evaluations, wall_s=time.perf_counter() - t0,
-        converged=converged, message=message, history=[list(h) for h in history])
+        converged=converged, message=message, history=[list(h) for h in history],
+        design=design_record(design, ev_design["rms_m"]))
