@@ -330,8 +330,8 @@ def design_ilc(J_design: np.ndarray, J_scen: list, e0: list, trials: int, noise_
         The lifted matrix (m/V) of every design scenario (the design model under its
         uncertainty): the certificate must hold on each.
     e0 : list of numpy.ndarray
-        The error ``r - x`` of every stage's first trial (m), measured: the prediction runs it
-        through the nominal design model.
+        The error ``r - x`` of the first trial on every design scenario (m), simulated on the
+        design model: the prediction's start.
     trials : int
         Trials the prediction runs.
     noise_rms_m : float
@@ -353,9 +353,6 @@ def design_ilc(J_design: np.ndarray, J_scen: list, e0: list, trials: int, noise_
     Jd = J_design[m:, :n - m]
     Js = [J[m:, :n - m] for J in J_scen]
     es = [np.asarray(e)[m:] for e in e0]
-    # the prediction runs every measured first-trial error through the nominal design model
-    # (the stage's own J is what no design has); the certificate is checked on every J_scen
-    Jp = [Jd] * len(es)
     rng = np.random.default_rng(seed)
     noise = rng.standard_normal((trials, n - m)) * noise_rms_m
     qs = {c: q_filter_matrix(n - m, c) for c in cutoffs}
@@ -363,8 +360,8 @@ def design_ilc(J_design: np.ndarray, J_scen: list, e0: list, trials: int, noise_
     cands = []
     for rho in rhos:
         L = learning_filter(Jd, rho)
-        pred = np.zeros((len(combos), len(es)))
-        for si, (J, e) in enumerate(zip(Jp, es)):
+        pred = np.zeros((len(combos), len(Js)))
+        for si, (J, e) in enumerate(zip(Js, es)):
             # every (Q, gain) at once: the lifted iteration of the module docstring from dv = 0
             dv = np.zeros((n - m, len(combos)))
             for j in range(trials):
@@ -493,7 +490,7 @@ def run_ilc(problem, controller: str = "ff", params: dict | None = None, *, tria
     tables = np.broadcast_to(v0, (S, n)).copy()
     seeds = [trial_seed(base_seed, 0)]
     run = _Trials(problem, host, scen).run
-    if design is None or trial_runner is None:
+    if trial_runner is None:
         res = run(tables, seeds[0])
     Jd = design_jacobian(problem, host, tables[0], seeds[0])
     if design is None:
@@ -505,8 +502,11 @@ def run_ilc(problem, controller: str = "ff", params: dict | None = None, *, tria
         dscen = dview.scenarios()
         Js = [Jd] + _linearised(problem, host, problem.plant(), dscen[1:],
                                 np.broadcast_to(tables[0], (len(dscen) - 1, n)), seeds[0])
-        # measured first-trial errors (what the sensor shows: y, the DSP's view)
-        e0 = [res.r_m - res.y_m[i] for i in range(S)]
+        # the prediction starts from the design model's first trial in every design scenario,
+        # so that the law is a function of the model and its uncertainty alone
+        pred = _Trials(dview, host, dscen).run(np.broadcast_to(tables[0], (len(dscen), n)),
+                                               seeds[0])
+        e0 = [pred.r_m - pred.x_m[i] for i in range(len(dscen))]
         design = design_ilc(Jd, Js, e0, int(trials), _noise_rms(problem), problem.Ts_s,
                             seed=base_seed, progress=progress)
         design.certified_on = design_record(dview)
