@@ -85,7 +85,7 @@ def write_report(problem, options, results, runner, staging: Path, cache, t_star
     from studio.report.markdown import render_markdown
 
     series = {}
-    for name in options.tuned_controllers:
+    for name in results["controllers"]:
         for rel in results["controllers"][name]["timeseries"].values():
             series[rel] = read_parquet(staging / rel)
     learned = results.get("ilc")

@@ -192,28 +192,44 @@ def run_stages(problem, options: FlowOptions, runner: Runner, staging: Path) -> 
     tune_opts = {k: getattr(options, k) for k in ("filter_order", "tune_optimizer",
                                                   "tune_objective", "tune_max_iter",
                                                   "tune_horizon_s", "jit")}
-    tuned, keys = {}, {}
+    # a controller that cannot be designed is marked so, with the reason, and the flow goes on
+    tuned, keys, refused = {}, {}, {}
     for name in options.tuned_controllers:
-        tuned[name], keys[name] = runner.run(
+        res, keys[name], why = runner.run_design(
             f"tune:{name}", tune_inputs(tune_problem, name, tune_opts, options),
             lambda ctx, name=name: stages.stage_tune(design, name, options, ctx))
+        if why is None:
+            tuned[name] = res
+        else:
+            refused[name] = why
     simulated = {}
-    for name in options.tuned_controllers:
+    for name in tuned:
         simulated[name], _ = runner.run(
             f"simulate:{name}", {"problem": tune_problem, "tune": keys[name]},
             lambda ctx, name=name: stages.stage_simulate(design, name, tuned[name], ctx),
             files_to="timeseries", total=2)
     learned = None
     if options.learns:
-        learned = run_learning(design, options, runner, tune_problem, tuned, keys)
+        if options.ilc_base != "ff" and options.ilc_base in refused:
+            refused["ilc"] = {"stage": LEARN_STAGE,
+                              "reason": f"its base {options.ilc_base} was not designed"}
+        else:
+            learned, refusal = run_learning(design, options, runner, tune_problem, tuned, keys)
+            if refusal is not None:
+                refused["ilc"] = refusal
     optimal = None
     if options.optimizes:
         from studio.flow.optimal import stage_optimal_ff
 
         # "." : the stage writes timeseries/ and optimal-ff/ itself
-        optimal, _ = runner.run(OPTIMIZE_STAGE, {"problem": tune_problem},
-                                lambda ctx: stage_optimal_ff(design, options, ctx),
-                                files_to=".", total=2)
+        optimal, _, refusal = runner.run_design(
+            OPTIMIZE_STAGE, {"problem": tune_problem},
+            lambda ctx: stage_optimal_ff(design, options, ctx), files_to=".", total=2)
+        if refusal is not None:
+            refused["optimal-ff"] = refusal
+    if not tuned:
+        raise StudioError("no controller could be designed: " + "; ".join(
+            f"{n}: {r['reason']}" for n, r in refused.items()), where=problem.path)
 
     best = best_controller(tuned)
     cg_opts = {k: getattr(options, k) for k in ("codegen_precision", "codegen_steps",
@@ -231,6 +247,7 @@ def run_stages(problem, options: FlowOptions, runner: Runner, staging: Path) -> 
             files_to=f"c/{purpose}", total=3)
 
     from studio.tune.compare import Comparison
+    from studio.tune.result import design_record
 
     comp = Comparison(amplitude_m=derived_quantities(problem)["reference_amplitude_m"],
                       results={n: TuneView(d) for n, d in tuned.items()})
@@ -246,14 +263,15 @@ def run_stages(problem, options: FlowOptions, runner: Runner, staging: Path) -> 
                     "spec": json_safe(problem_inputs(problem, "identification", "reference",
                                                       "variation"), nonfinite="keep"),
                     "derived": derived_quantities(problem),
-                    "scenarios": problem.scenarios(), "models": models},
+                    "scenarios": problem.scenarios(), "models": models,
+                    "design_uncertainty": design_record(design.design_view())},
         "identification": {"record": record, "reference_params": true_params,
                            "reference_kind": ("true values (synthetic record)"
                                               if record["source"]["kind"] == "synthetic"
                                               else "the problem's values"),
                            "lsq": lsq, "pso": pso},
-        "controllers": {n: {"tune": tuned[n], **simulated[n]}
-                        for n in options.tuned_controllers},
+        "controllers": {n: {"tune": tuned[n], **simulated[n]} for n in tuned},
+        **({"not_designed": refused} if refused else {}),
         "comparison": {"amplitude_m": comp.amplitude_m,
                        "rows": json_safe(comp.rows(), nonfinite="keep")},
         "best": best,
@@ -274,7 +292,8 @@ def tune_inputs(tune_problem: dict, name: str, tune_opts: dict, options: FlowOpt
 
 def run_learning(design, options: FlowOptions, runner: Runner, tune_problem: dict, tuned: dict,
                  keys: dict) -> dict:
-    """Stage ``learn:ilc`` (:func:`studio.flow.learning.stage_learn_ilc`) through the cache.
+    """Stage ``learn:ilc`` (:func:`studio.flow.learning.stage_learn_ilc`) through the cache:
+    ``(result, None)``, or ``(None, refusal)`` when no learning law could be designed.
 
     Keyed by the design problem's inputs, the trial count, the base and (for a feedback base)
     the key of its tuning stage; its files land in the report's ``timeseries/`` and ``ilc/``.
@@ -286,7 +305,7 @@ def run_learning(design, options: FlowOptions, runner: Runner, tune_problem: dic
     inputs = {"problem": tune_problem, "base": base, "trials": options.ilc_trials,
               "base_tune": keys.get(base) if base_tuned is not None else None}
     # "." : the stage writes timeseries/ and ilc/ itself
-    learned, _ = runner.run(LEARN_STAGE, inputs,
-                            lambda ctx: stage_learn_ilc(design, options, base_tuned, ctx),
-                            files_to=".", total=options.ilc_trials + 1)
-    return learned
+    learned, _, refusal = runner.run_design(
+        LEARN_STAGE, inputs, lambda ctx: stage_learn_ilc(design, options, base_tuned, ctx),
+        files_to=".", total=options.ilc_trials + 1)
+    return learned, refusal

@@ -88,6 +88,29 @@ class Runner:
         return result, key
 
 
+    def run_design(self, name: str, inputs, fn, **kwargs):
+        """:meth:`run` for a stage that designs one controller: a design or solver refusal
+        (:class:`~studio.errors.DesignError`, :class:`~studio.errors.SolverError`) does not end
+        the flow.  Returns ``(result, key, None)``, or ``(None, key, refusal)`` with the refusal
+        ``{"stage", "reason"}`` recorded among the stages (``refused``)."""
+        from studio.errors import DesignError, SolverError
+        from studio.flow.cache import stage_key
+
+        t0 = time.perf_counter()
+        try:
+            result, key = self.run(name, inputs, fn, **kwargs)
+        except (DesignError, SolverError) as exc:
+            wall = time.perf_counter() - t0
+            reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            key = stage_key(name, inputs)
+            self.records.append({"name": name, "key": key, "cached": False, "wall_s": wall,
+                                 "refused": reason})
+            self.display.finish(name, False, wall)
+            self.current = None
+            return None, key, {"stage": name, "reason": reason}
+        return result, key, None
+
+
 def isatty(stream) -> bool:
     try:
         return bool(stream.isatty())

@@ -10,30 +10,13 @@ from __future__ import annotations
 from studio.report import figures as F
 from studio.report.document import (Bullets, Code, Document, Figure, Heading, Paragraph, Table,
                                     fmt)
+from studio.report.labels import label as _label, nm as _nm, um as _um
+from studio.report.learning_sections import learning_section as _learning
+from studio.report.learning_sections import optimal_ff_section as _optimal_ff
 from studio.report.manifest import portable_path
-
-#: how a parameter is named in the report's tables, with its unit
-PARAM_LABELS = {
-    "M_kg": ("M", "kg"), "D_Ns_per_m": ("D", "N s/m"), "K_N_per_m": ("K", "N/m"),
-    "T_N_per_V": ("T", "N/V"), "a1_per_m": ("a1", "1/m"), "a2_per_m2": ("a2", "1/m^2"),
-    "b1_N_per_m": ("b1", "N/m"), "b0_N": ("b0", "N"),
-}
 
 #: thesis figures the per-controller plots correspond to (Chapter 4)
 THESIS_FIGURES = "Fig. 39-52"
-
-
-def _label(name: str) -> str:
-    sym, unit = PARAM_LABELS.get(name, (name, ""))
-    return f"{sym} ({unit})" if unit else sym
-
-
-def _um(v):
-    return "-" if v is None else f"{1e6 * v:.4g}"
-
-
-def _nm(v):
-    return "-" if v is None else f"{1e9 * v:.4g}"
 
 
 def build_document(problem, options, results: dict, series: dict) -> Document:
@@ -60,6 +43,7 @@ def build_document(problem, options, results: dict, series: dict) -> Document:
     _problem(doc, results)
     _identification(doc, results, series)
     _controllers(doc, results, series)
+    _not_designed(doc, results)
     if results.get("ilc") is not None:
         _learning(doc, results, series)
     if results.get("optimal_ff") is not None:
@@ -166,8 +150,20 @@ def _models(doc, p):
     kind = ("identified by least squares on the record of the truth" if d["kind"] == "identified"
             else "the problem's [plant], [hysteresis] and [creep]")
     run_on = ("the problem's [truth]" if t["given"] else "the design model itself (no [truth])")
+    unc = p.get("design_uncertainty")
+    seen = ""
+    if unc:
+        u = unc["uncertainty"]
+        rel = u["relative"]
+        widths = rel if isinstance(rel, (list, tuple)) else [rel] * len(u["parameters"])
+        varied = ", ".join(f"{n} +-{fmt(100 * w)} %" for n, w in zip(u["parameters"], widths))
+        seen = (f"  Every design step (the tuner's objective and margins, rc's ranking, the "
+                f"learning law and its certificate, the optimal feedforward, IMC's internal "
+                f"model) saw the design model under its uncertainty only: "
+                f"{varied or 'none'} ({u['design']}, {unc['n_scenarios']} design scenarios).  "
+                "The truth produced the records, the learning trials and the reported metrics.")
     doc.add(Paragraph(f"Designed on: {kind} ({d['description']}).  Run on: {run_on} "
-                      f"({t['description']}); every metric below is the truth's."))
+                      f"({t['description']}); every metric below is the truth's.{seen}"))
     names = list(dict.fromkeys(list(d["params"]) + list(t["params"])))
     rows = tuple((_label(k), fmt(d["params"].get(k), 6), fmt(t["params"].get(k), 6))
                  for k in names)
@@ -262,6 +258,7 @@ def _controllers(doc, results, series):
                               f"{fmt(100 * tune['saturation_fraction'], 3)} % of samples at a limit"),
             ("tuning", f"{tune['optimizer']}, {tune['objective']} case, {tune['evaluations']} "
                        f"evaluations, {fmt(tune['wall_s'], 3)} s: {tune['message'][:120]}"),
+            *((("designed on", _design_text(tune["design"])),) if tune.get("design") else ()),
         ]
         rows += _last_period_rows(results, c, series)
         if la.get("available"):
@@ -288,6 +285,26 @@ def _controllers(doc, results, series):
             doc.add(Figure(f"{name}_sensitivity", F.sensitivity(
                 la["f_Hz"], la["S_mag"], la["T_mag"], f"{name}: |S| and |T|"),
                 f"{name}: sensitivity and complementary sensitivity of the linearised loop."))
+
+
+def _design_text(design: dict) -> str:
+    """What a tuning saw: the design model, its scenarios and the design objective there."""
+    text = f"the design model ({design['model']}) over {design['n_scenarios']} design scenarios"
+    if design.get("worst_rms_m") is not None:
+        text += (f"; its RMS error there: nominal {_nm(design.get('rms_m'))} nm, worst "
+                 f"{_nm(design['worst_rms_m'])} nm")
+    return text
+
+
+def _not_designed(doc, results):
+    """The controllers the flow could not design, and why (the rest is published)."""
+    refused = results.get("not_designed") or {}
+    if not refused:
+        return
+    doc.add(Heading(2, "Not designed"))
+    doc.add(Table(("controller", "stage", "reason"),
+                  tuple((n, f"`{r['stage']}`", r["reason"][:300]) for n, r in refused.items()),
+                  align=("l", "l", "l")))
 
 
 def _period_samples(results) -> int | None:
@@ -332,107 +349,6 @@ def _last_period_rows(results, c, series) -> list:
                      f"{rc['steady_periods']} periods of the reference extended until "
                      f"{'settled' if rc.get('steady_settled') else 'the cap (not settled)'}"))
     return rows
-
-
-def _learning(doc, results, series):
-    """Iterative learning control (``results.json`` ``ilc``, :mod:`studio.flow.learning`)."""
-    ilc = results["ilc"]
-    d = ilc["design"]
-    rms = ilc["rms_m_per_trial"]
-    n = ilc["trials"]
-    base = ("the table alone (no feedback)" if ilc["base"] == "ff" else
-            f"the table under the tuned `{ilc['base']}`")
-    doc.add(Heading(2, "Iterative learning control"))
-    q = ("no Q filter" if d["q_cutoff"] is None else
-         f"Q cutoff {fmt(d['q_cutoff'], 3)} of Nyquist ({fmt(d['q_cutoff_Hz'], 4)} Hz)")
-    doc.add(Paragraph(
-        f"A voltage table learned over {n} trials, {base}: every trial is the whole reference "
-        f"from rest, on the truth in each of the {len(ilc['scenarios'])} scenarios (each learns "
-        f"its own table, with fresh sensor noise every trial); the first table is the "
-        f"{ilc['start']} model's.  The update is the norm-optimal learning filter of the design "
-        f"model's lifted system with gain {fmt(d['gain'], 3)}, {q}, regularisation "
-        f"{fmt(d['rho_rel'], 3)} of its squared norm and a {d['shift']}-sample shift; the "
-        f"predicted contraction of the table error per trial is at most "
-        f"{fmt(max(d['contraction']), 4)} over the scenarios (below 1: monotonic convergence).  "
-        f"Series of the last trial: `{ilc['timeseries']['nominal']}` and "
-        f"`{ilc['timeseries']['worst']}`; learned tables: `{ilc['tables']}` and, as a wave-table "
-        f"file for `studio codegen table --table`, `{ilc['table_file']}`."))
-    w = ilc["worst_scenario"]
-    first_worst = rms[0].index(max(rms[0]))
-    over = ", ".join(f"{_label(k)} = {fmt(v, 6)}" for k, v in w["overrides"].items())
-    doc.add(Table(("trial", "nominal RMS (nm)", "worst RMS (nm)", "worst scenario"), (
-        ("0 (starting table)", _nm(rms[0][0]), _nm(max(rms[0])),
-         str(first_worst) + (" (nominal)" if first_worst == 0 else "")),
-        (f"{n} (last)", _nm(ilc["nominal_rms_m"]), _nm(ilc["worst_rms_m"]),
-         f"{w['index']} ({over or 'nominal'})")),
-        caption="RMS tracking error (true position) before and after learning",
-        align=("l", "r", "r", "l")))
-    rows = tuple((str(i) + (" (nominal)" if i == 0 else ""), _nm(rms[0][i]), _nm(rms[-1][i]),
-                  fmt(d["contraction"][i], 4) if i < len(d["contraction"]) else "-")
-                 for i in range(len(rms[0])))
-    doc.add(Table(("scenario", "trial 0 RMS (nm)", f"trial {n} RMS (nm)", "contraction"), rows,
-                  align=("l", "r", "r", "r")))
-    if "reachable_worst_rms_m" in ilc:
-        m = ilc["reachable_from_sample"]
-        doc.add(Paragraph(
-            f"The first {m} samples are out of any command's reach (the computation delay and "
-            f"the hold): the stage is still at rest there whatever the table, which alone gives "
-            f"{_nm(ilc['causal_floor_rms_m'])} nm RMS over the horizon on this reference.  Over "
-            f"the samples from {m} on, where learning acts, the last trial's worst RMS is "
-            f"{_nm(ilc['reachable_worst_rms_m'])} nm (`ilc.reachable_rms_m_per_trial`)."))
-    if ilc.get("bounded_steps"):
-        lo, hi = ilc["voltage_range_V"]
-        doc.add(Paragraph(
-            f"{len(ilc['bounded_steps'])} updates (trial and scenario in "
-            f"`ilc.bounded_steps`) would have taken a table out of the actuator's range "
-            f"[{fmt(lo, 4)}, {fmt(hi, 4)}] V; each was solved within it (the norm-optimal step "
-            f"as a box-constrained QP), so the tables learn to anticipate the clipped corners "
-            f"instead of asking for a voltage the actuator cannot give."))
-    labels = ["0 (nominal)"] + [str(i) for i in range(1, len(rms[0]))]
-    doc.add(Figure("ilc_convergence", F.learning_convergence(
-        rms, labels, "Iterative learning: RMS error per trial"),
-        "RMS tracking error after every trial, one line per scenario (trial 0: the starting "
-        "table), from `results.json` (`ilc.rms_m_per_trial`)."))
-    tables = series[ilc["tables"]]
-    ts = series[ilc["timeseries"]["nominal"]]
-    doc.add(Figure("ilc_table", F.wave_table(tables["t_s"], tables["v0_V"], ts["r_m"],
-                                             "Learned voltage table, nominal scenario"),
-                   f"The nominal scenario's learned table (`{ilc['tables']}`, column `v0_V`) "
-                   f"and the reference (`{ilc['timeseries']['nominal']}`)."))
-
-
-def _optimal_ff(doc, results, series):
-    """The optimal feedforward (``results.json`` ``optimal_ff``, :mod:`studio.flow.optimal`)."""
-    o = results["optimal_ff"]
-    sv = o["solver"]
-    doc.add(Heading(2, "Optimal feedforward"))
-    doc.add(Paragraph(
-        "The commanded voltage of every sample that minimises the RMS tracking error of the "
-        "known reference on the design model (nominal scenario), within the DAC's and the "
-        f"amplifier's limits and with the computation delay: IPOPT {sv['status']} after "
-        f"{sv['iterations']} iterations ({sv['evaluations']} simulations, {sv['hessian']} "
-        f"Hessian, {fmt(sv['wall_s'], 3)} s), predicted {_nm(sv['predicted_rms_m'])} nm RMS "
-        f"from {_nm(sv['start_rms_m'])} nm at its start (the clipped inverse feedforward).  "
-        f"Played open loop on the truth in every scenario with exact quantisers and sensor "
-        f"noise: series `{o['timeseries']['nominal']}` and `{o['timeseries']['worst']}`, the "
-        f"table as a wave-table file for `studio codegen table --table`: `{o['table_file']}`."))
-    w = o["worst_scenario"]
-    over = ", ".join(f"{_label(k)} = {fmt(v, 6)}" for k, v in w["overrides"].items())
-    rows = tuple((str(i) + (" (nominal)" if i == 0 else ""), _nm(r), _nm(pp))
-                 for i, (r, pp) in enumerate(zip(o["scenario_rms_m"], o["scenario_pp_m"])))
-    doc.add(Table(("scenario", "RMS (nm)", "p-p (nm)"), rows, align=("l", "r", "r"),
-                  caption=f"The nominal optimum in every scenario (worst: {w['index']}, "
-                          f"{over or 'nominal'}; voltage range [{fmt(o['u_min_V'], 4)}, "
-                          f"{fmt(o['u_max_V'], 4)}] V)"))
-    ts = series[o["timeseries"]["nominal"]]
-    doc.add(Figure("optimal-ff_table", F.wave_table(ts["t_s"], ts["u_V"], ts["r_m"],
-                                                    "Optimal feedforward, nominal scenario"),
-                   f"The voltage applied at the actuator (`{o['timeseries']['nominal']}`, "
-                   "column `u_V`: the table delayed by the computation delay) and the "
-                   "reference."))
-    doc.add(Figure("optimal-ff_error", F.tracking_error(ts["t_s"], ts["r_m"] - ts["x_m"],
-                                                        "optimal-ff: tracking error"),
-                   "optimal-ff: tracking error r - x (true position), nominal scenario."))
 
 
 def _accuracy_text(c):
