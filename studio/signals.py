@@ -30,6 +30,7 @@ __all__ = [
     "staircase",
     "chirp",
     "multisine",
+    "multisine_frequencies_Hz",
     "SIGNALS",
     "make_signal",
     "five_point_derivative",
@@ -268,6 +269,15 @@ def chirp(t_s, amplitude_m: float, f0_Hz: float, f1_Hz: float, duration_s: float
     return c + a * np.sin(phase)
 
 
+def multisine_frequencies_Hz(f_min_Hz: float, f_max_Hz: float, n_tones: int) -> np.ndarray:
+    """The tone frequencies of :func:`multisine`: ``linspace(f_min, f_max, n_tones)``, Hz (one
+    tone: ``f_min``).  They share the period ``1 / gcd`` of the frequencies when that exists,
+    e.g. 0.1 s for ``f_min = 10``, ``f_max = 2000``, ``n_tones = 200`` (10 Hz apart)."""
+    n = int(n_tones)
+    return (np.linspace(float(f_min_Hz), float(f_max_Hz), n) if n > 1
+            else np.array([float(f_min_Hz)]))
+
+
 def multisine(t_s, amplitude_rms: float, f_min_Hz: float, f_max_Hz: float, n_tones: int,
               seed: int | None) -> np.ndarray:
     """Random-phase multisine of equal-amplitude tones with a given RMS value.
@@ -314,7 +324,7 @@ def multisine(t_s, amplitude_rms: float, f_min_Hz: float, f_max_Hz: float, n_ton
     if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer))):
         raise StudioError(f"signal 'multisine': seed must be an integer or None, got {seed!r}")
     n = int(n_tones)
-    freqs = np.linspace(f_min, f_max, n) if n > 1 else np.array([f_min])
+    freqs = multisine_frequencies_Hz(f_min, f_max, n)
     phases = np.random.default_rng(seed).uniform(0.0, 2.0 * np.pi, size=n)
     amp = rms_value * math.sqrt(2.0 / n)
     tt = t.reshape(-1, 1)

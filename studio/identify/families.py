@@ -16,6 +16,11 @@ ratios to it matter), ``M, D`` quasi-static with ``D`` fitted (the displacement 
 equation-error fit.  The creep variant starts from the family's fit without creep and creep gains
 of zero (fitted non-negative), so it is never worse on the training window than its parent; its
 time constants are held (a few seconds of record do not determine them).
+
+A candidate may carry a structural mode (``mode_start``, e.g. from
+:func:`studio.identify.frf.locate_mode` on a multisine record): the mode sits between the
+actuator and the measured position, starts from the given frequency and damping ratio, and both
+are fitted with the rest.
 """
 
 from __future__ import annotations
@@ -33,7 +38,7 @@ from studio.models.hysteresis import hysteresis_class
 from studio.models.plant import LinearParams
 from studio.models.prandtl_ishlinskii import pi_weight_names
 
-__all__ = ["FAMILIES", "CREEP_TIME_CONSTANTS_S", "stage_problem_dict", "fit_family",
+__all__ = ["FAMILIES", "CREEP_TIME_CONSTANTS_S", "MODE_FIT", "stage_problem_dict", "fit_family",
            "split_windows", "model_table"]
 
 #: hysteresis family -> the parameters fitted with ``D`` and ``T`` (the others keep their start)
@@ -43,6 +48,9 @@ FAMILIES = {
     "bouc-wen": ["alpha_d_m_per_V", "beta_per_V", "gamma_per_V", "n_exp"],
     "prandtl-ishlinskii": pi_weight_names(8),
 }
+
+#: the structural mode's parameters a candidate with a mode fits
+MODE_FIT = ["mode_frequency_Hz", "mode_damping_ratio"]
 
 #: time constants of the creep modes, s: a decade apart, from below the sample-to-sample lag of
 #: a 1 Hz record to beyond its few seconds
@@ -66,7 +74,8 @@ def static_gain_m_per_V(record) -> float:
 
 
 def stage_problem_dict(record, model: str, hysteresis: dict | None = None,
-                       linear: dict | None = None, creep: dict | None = None) -> dict:
+                       linear: dict | None = None, creep: dict | None = None,
+                       mode: dict | None = None) -> dict:
     """A problem-file table for fitting ``model`` to ``record``.
 
     Parameters
@@ -82,6 +91,8 @@ def stage_problem_dict(record, model: str, hysteresis: dict | None = None,
         quasi-static mechanics and the record's static gain).
     creep : dict, optional
         A ``[creep]`` table.
+    mode : dict, optional
+        A ``[mode]`` table (``frequency_Hz``, ``damping_ratio``).
     """
     if linear is None:
         K = NOMINAL_K_N_PER_M
@@ -104,6 +115,8 @@ def stage_problem_dict(record, model: str, hysteresis: dict | None = None,
            "control": {"period_s": Ts}}
     if creep:
         out["creep"] = dict(creep)
+    if mode:
+        out["mode"] = dict(mode)
     return out
 
 
@@ -112,7 +125,8 @@ def _split(params: dict, model: str) -> tuple[dict, dict]:
     linear = {"mass_kg": params["M_kg"], "damping_Ns_per_m": params["D_Ns_per_m"],
               "stiffness_N_per_m": params["K_N_per_m"], "gain_N_per_V": params["T_N_per_V"]}
     hyst = {k: params[k] for k in hysteresis_class(model)({k: v for k, v in params.items()
-                                                           if not k.startswith("creep_")
+                                                           if not k.startswith(("creep_",
+                                                                                "mode_"))
                                                            }).param_names}
     if model == "prandtl-ishlinskii":
         hyst["n_operators"] = len([k for k in hyst if k.startswith("w")])
@@ -120,8 +134,10 @@ def _split(params: dict, model: str) -> tuple[dict, dict]:
 
 
 def fit_family(train, validation, model: str, creep: bool, *, start: dict | None = None,
-               skip_s: float = 1.0, max_iter: int = 40, substeps: int | None = 3):
-    """Fit one family (optionally with creep) to ``train`` and score it on ``validation``.
+               skip_s: float = 1.0, max_iter: int = 40, substeps: int | None = 3,
+               mode_start: dict | None = None):
+    """Fit one family (optionally with creep, with a structural mode) to ``train`` and score it
+    on ``validation``.
 
     Parameters
     ----------
@@ -140,12 +156,18 @@ def fit_family(train, validation, model: str, creep: bool, *, start: dict | None
     max_iter : int
         Most residual evaluations.
     substeps : int, optional
-        Sub-steps per sample of the fit's simulation.
+        Sub-steps per sample of the fit's simulation; with a mode at least
+        :func:`~studio.identify.parameters.mode_substeps` at its start frequency.
+    mode_start : dict, optional
+        ``mode_frequency_Hz``, ``mode_damping_ratio``: add a structural mode starting there
+        and fit both (:data:`MODE_FIT`) with the rest.  Without it the candidate has the mode
+        of ``start`` when that names one (the fit of the same family with its mode), else none.
 
     Returns
     -------
     IdentResult
     """
+    from studio.identify.parameters import mode_substeps
     from studio.problem import parse_problem
 
     if model not in FAMILIES:
@@ -156,18 +178,39 @@ def fit_family(train, validation, model: str, creep: bool, *, start: dict | None
         n = len(CREEP_TIME_CONSTANTS_S)
         creep_table = {"model": "modes", "gains": [0.0] * n,
                        "time_constants_s": list(CREEP_TIME_CONSTANTS_S)}
+    if mode_start is None and start is not None and all(k in start for k in MODE_FIT):
+        mode_start = {k: start[k] for k in MODE_FIT}
+    mode_table = None
+    if mode_start is not None:
+        missing = [k for k in MODE_FIT if k not in mode_start]
+        if missing:
+            raise StudioError(f"mode_start lacks {missing}; give both {MODE_FIT}", "mode_start")
+        mode_table = {"frequency_Hz": float(mode_start["mode_frequency_Hz"]),
+                      "damping_ratio": float(mode_start["mode_damping_ratio"])}
     if start is None:
-        table = stage_problem_dict(train, model, creep=creep_table)
-        how = "auto"
+        table = stage_problem_dict(train, model, creep=creep_table, mode=mode_table)
+        # the equation error regresses the actuator's equation on the measured position, which
+        # with a mode is the mode's output (its acceleration near the resonance is the mode's):
+        # a biased start, so a candidate with a mode starts from the family's start values
+        how = "auto" if mode_table is None else "problem"
     else:
         linear, hyst = _split(start, model)
         table = stage_problem_dict(train, model, hysteresis=hyst, linear=linear,
-                                   creep=creep_table)
+                                   creep=creep_table, mode=mode_table)
         how = "problem"
-    problem = parse_problem(table)
+    try:
+        problem = parse_problem(table)
+    except StudioError as exc:  # a mode start that is not a mode
+        if mode_table is None:
+            raise
+        raise StudioError(exc.message, "mode_start") from None
     fit = ["D", "T"] + FAMILIES[model]
     if creep:
         fit += [f"creep_g{i}" for i in range(1, len(CREEP_TIME_CONSTANTS_S) + 1)]
+    if mode_table is not None:
+        fit += MODE_FIT
+        if substeps is not None:
+            substeps = max(int(substeps), mode_substeps(problem.plant(), train.Ts_s))
     est = LeastSquares(model=model, start=how, skip_s=skip_s, estimate_initial_state=True,
                        max_iter=max_iter, substeps=substeps)
     return est.fit(problem, train, fit=fit, validation=validation)
@@ -204,7 +247,7 @@ def split_windows(record, train_fraction: float = 0.55, skip_s: float = 1.0,
 
 def model_table(record, train_s: tuple[float, float], validation_s: tuple[float, float], *,
                 models=tuple(FAMILIES), skip_s: float = 1.0, max_iter: int = 40,
-                substeps: int | None = 3, progress=None) -> dict:
+                substeps: int | None = 3, progress=None, mode_start: dict | None = None) -> dict:
     """Fit every family with and without creep; rank them by validation RMS.
 
     Parameters
@@ -220,6 +263,9 @@ def model_table(record, train_s: tuple[float, float], validation_s: tuple[float,
         See :func:`fit_family`.
     progress : callable, optional
         Called with one line per finished fit.
+    mode_start : dict, optional
+        Give every candidate a structural mode starting there (see :func:`fit_family`); the
+        rows then say ``"mode": True``.
 
     Returns
     -------
@@ -239,13 +285,15 @@ def model_table(record, train_s: tuple[float, float], validation_s: tuple[float,
         for creep in (False, True):
             t0 = time.perf_counter()
             r = fit_family(train, valid, model, creep, start=parent, skip_s=skip_s,
-                           max_iter=max_iter, substeps=substeps)
+                           max_iter=max_iter, substeps=substeps, mode_start=mode_start)
             if not creep:
                 parent = r.params
             row = {"model": model, "creep": creep, "n_fitted": len(r.fitted),
                    "fit_rms_m": r.fit_rms_m, "validation_rms_m": r.validation_rms_m,
                    "converged": bool(r.converged), "wall_s": time.perf_counter() - t0,
                    "params": {k: float(v) for k, v in r.params.items()}}
+            if mode_start is not None:
+                row["mode"] = True
             rows.append(row)
             if progress is not None:
                 progress(f"{model}{' + creep' if creep else ''}: fit "

@@ -17,7 +17,8 @@ from studio.models.hysteresis import hysteresis_class, make_hysteresis
 from studio.models.plant import PLANT_PARAM_NAMES, LinearParams, Plant
 
 __all__ = ["SHORT_NAMES", "resolve_fit", "default_fit", "default_hysteresis_params",
-           "make_plant", "with_params", "quasi_static_mechanics", "default_substeps"]
+           "make_plant", "with_params", "quasi_static_mechanics", "default_substeps",
+           "mode_substeps", "MODE_H_OMEGA"]
 
 
 #: Short names accepted by ``--fit`` for the linear parameters.
@@ -137,7 +138,8 @@ def make_plant(problem_or_plant, model: str | None = None, record=None,
     except KeyError as exc:
         raise StudioError(str(exc).strip("'\""), "--model") from None
     design = problem.design_stage()
-    return Plant(problem.linear, hyst, sign_eps=eps, creep=design.creep())
+    return Plant(problem.linear, hyst, sign_eps=eps, creep=design.creep(),
+                 mode=design.mode())
 
 
 def with_params(plant: Plant, values: dict) -> Plant:
@@ -185,11 +187,29 @@ def quasi_static_mechanics(K_N_per_m: float, tau_s: float = 2e-4) -> dict:
     return {"M_kg": K_N_per_m * tau_s ** 2 / 2.0, "D_Ns_per_m": 1.5 * K_N_per_m * tau_s}
 
 
+#: sub-step times the structural mode's angular frequency, at most: the mode is driven by the
+#: actuator's position taken linear over a sub-step, which errs by about ``(w h)^2 / 12`` at the
+#: mode's frequency (measured against the FOH discretisation of the transfer function: 1.6 % at
+#: ``w h = 0.44``, 0.1 % at 0.11); 0.1 keeps the error there below 1e-3
+MODE_H_OMEGA = 0.1
+
+
+def mode_substeps(plant: Plant, Ts_s: float) -> int:
+    """Sub-steps per sample that resolve the plant's structural mode (1 without one): ``h w <=``
+    :data:`MODE_H_OMEGA`."""
+    if plant.mode is None:
+        return 1
+    w = 2.0 * math.pi * plant.mode.frequency_Hz
+    return max(1, int(math.ceil(Ts_s * w / MODE_H_OMEGA - 1e-9)))
+
+
 def default_substeps(plant: Plant, Ts_s: float) -> int:
-    """Sub-steps per sample: the plant's own rule, and at most a quarter of the slower pole's
-    time constant (see :func:`quasi_static_mechanics` for why)."""
+    """Sub-steps per sample: the plant's own rule, at most a quarter of the slower pole's
+    time constant (see :func:`quasi_static_mechanics` for why) and, with a structural mode,
+    :func:`mode_substeps`."""
     slow = float(np.min(np.abs(plant.linear.poles_rad_per_s)))
-    return max(plant.substeps_for(Ts_s), int(math.ceil(4.0 * Ts_s * slow - 1e-9)))
+    return max(plant.substeps_for(Ts_s), int(math.ceil(4.0 * Ts_s * slow - 1e-9)),
+               mode_substeps(plant, Ts_s))
 
 
 def default_fit(problem_or_plant, plant: Plant) -> list[str]:

@@ -101,3 +101,39 @@ def test_unknown_family_is_a_clear_error():
     rec = Record(t_s=t, u=u, x_m=1e-7 * u)
     with pytest.raises(StudioError, match="unknown model family"):
         fit_family(rec, rec, "maxwell-slip", False)
+
+
+@pytest.mark.slow
+def test_a_candidate_with_the_located_mode_beats_the_one_without():
+    """A second-order Dahl stage with a 120 Hz mode under a multisine (2 s, 1 kHz, 1 nm
+    noise): the family without a mode, the mode located in the ratio of the record's response
+    to that fit's linear part, and the family with the mode from there.  Measured: 7.9 um and
+    0.16 um validation RMS after 25 evaluations each (the mode fit still converging)."""
+    from studio.identify.data import record_slice
+    from studio.identify.frf import frf_at_lines, locate_mode
+    from studio.identify.output_error import OutputError
+    from studio.signals import multisine, multisine_frequencies_Hz
+
+    Ts = 1e-3
+    t = np.arange(0.0, 2.5, Ts)
+    lines = dict(f_min_Hz=2.0, f_max_Hz=200.0, n_tones=100)  # 2 Hz apart: a 0.5 s period
+    u = 60.0 + multisine(t, 30.0, seed=4, **lines)
+    dummy = Record(t_s=t, u=u, x_m=1.3e-7 * u)
+    table = stage_problem_dict(dummy, "dahl2", mode={"frequency_Hz": 120.0,
+                                                     "damping_ratio": 0.05})
+    plant = parse_problem(table).design_stage().plant()
+    x = OutputError(plant, dummy, []).simulate(np.zeros(0))
+    rec = Record(t_s=t, u=u, x_m=x + 1e-9 * np.random.default_rng(3).standard_normal(t.size))
+    train, valid = record_slice(rec, 0.0, 1.5), record_slice(rec, 1.2, 2.5)
+    plain = fit_family(train, valid, "dahl2", False, skip_s=0.3, max_iter=25)
+    frf = frf_at_lines(train, multisine_frequencies_Hz(**lines), periods_skip=1)
+    start = locate_mode(frf, plain.params)
+    assert start["mode_frequency_Hz"] == pytest.approx(120.0, rel=0.02)
+    with_mode = fit_family(train, valid, "dahl2", False, skip_s=0.3, max_iter=25,
+                           mode_start=start)
+    assert {"mode_frequency_Hz", "mode_damping_ratio"} <= set(with_mode.fitted)
+    assert "mode_frequency_Hz" not in plain.params
+    assert with_mode.validation_rms_m * 3 < plain.validation_rms_m
+    assert with_mode.params["mode_frequency_Hz"] == pytest.approx(120.0, rel=0.01)
+    with pytest.raises(StudioError, match="mode_start lacks"):
+        fit_family(train, valid, "dahl2", False, mode_start={"mode_frequency_Hz": 120.0})
