@@ -39,9 +39,11 @@ DSP_ANGULAR_RAD_PER_S = math.pi / 4.0
 def problem_inputs(problem, *sections) -> dict:
     """The parts of ``problem`` a stage depends on (not its name, path or description)."""
     d = problem.to_dict()
-    # creep and truth are in the dictionary only when the problem has them
+    # creep, mode, truth and the design-side uncertainty are in the dictionary only when the
+    # problem has them
     keep = {"seed", "linear", "hysteresis_model", "hysteresis_params", "Ts_s", "actuator",
-            "sensor", "simulation", "creep_params", "truth"} | set(sections)
+            "sensor", "simulation", "creep_params", "mode_params", "truth",
+            "design_variation"} | set(sections)
     return {k: d[k] for k in sorted(keep) if k in d}
 
 
@@ -167,13 +169,48 @@ def stage_identify_lsq(problem, options: FlowOptions, record_info: dict, staging
         # geometric centre for positive ranges (the parameters span decades), else the midpoint
         start = {n: math.sqrt(lo * hi) if lo > 0 else 0.5 * (lo + hi) for n, (lo, hi) in box.items()}
     measured = record_info["source"]["kind"] == "measured"
+    frf = record_frf(problem, train, box)
+    if frf.get("mode_start") and isinstance(start, dict):
+        # the structural mode starts where the record's FRF shows it (within the box)
+        for n, v in frf["mode_start"].items():
+            lo, hi = box[n]
+            start[n] = float(min(max(v, lo), hi))
     ctx.report(0, None, "identify-lsq: fitting")
     res = LeastSquares(start=start, max_iter=options.lsq_max_iter,
                        estimate_initial_state=measured).fit(problem, train, fit=list(box),
                                                             validation=val)
     d = res.to_dict()
-    d.update({"box": box, "start_values": start})
+    d.update({"box": box, "start_values": start, "frf": frf})
+    if frf.get("f_Hz"):
+        from studio.identify.frf import model_frf
+
+        fitted = problem.with_design(res.params).design_stage()
+        G = model_frf(fitted, np.asarray(frf["f_Hz"]), Ts_s=float(train.t_s[1] - train.t_s[0]))
+        frf["model_G_re"], frf["model_G_im"] = G.real.tolist(), G.imag.tolist()
     return d
+
+
+def record_frf(problem, train, box: dict) -> dict:
+    """The training record's FRF at its excitation's lines (:mod:`studio.identify.frf`) and,
+    when the design model has a structural mode whose parameters are fitted, the mode the FRF
+    shows against the design model's linear part without it (the fit's start).  A record the
+    FRF cannot be taken of (no multisine, too short) gives ``{"available": False, "reason"}``."""
+    from studio.errors import StudioError
+    from studio.identify.frf import frf_at_lines, locate_mode
+
+    try:
+        frf = frf_at_lines(train)
+    except StudioError as exc:
+        return {"available": False, "reason": str(exc)[:300]}
+    out = {"available": True, "f_Hz": frf.f_Hz.tolist(), "G_re": frf.G_m_per_V.real.tolist(),
+           "G_im": frf.G_m_per_V.imag.tolist(), "std_m_per_V": frf.std_m_per_V.tolist(),
+           "n_periods": int(frf.n_periods)}
+    design = problem.design_stage()
+    names = ("mode_frequency_Hz", "mode_damping_ratio")
+    if design.mode_params and all(n in box for n in names):
+        found = locate_mode(frf, design)
+        out["mode_start"] = ({n: float(found[n]) for n in names} if found else None)
+    return out
 
 
 def stage_identify_pso(problem, options: FlowOptions, record_info: dict, staging: Path,

@@ -220,6 +220,21 @@ def _identification(doc, results, series):
         {"least squares": lsq.get("history", []), "particle swarm": pso.get("history", [])}),
         "Best fit RMS against model evaluations (a least-squares evaluation also computes the "
         "sensitivities)."))
+    frf = lsq.get("frf") or {}
+    if frf.get("available") and frf.get("model_G_re"):
+        import numpy as np
+
+        data = np.asarray(frf["G_re"]) + 1j * np.asarray(frf["G_im"])
+        model = np.asarray(frf["model_G_re"]) + 1j * np.asarray(frf["model_G_im"])
+        located = frf.get("mode_start")
+        doc.add(Figure("identification_frf", F.frf(
+            frf["f_Hz"], data, model, "Fit record's FRF and the identified model's"),
+            f"The fit record's frequency response at its {len(frf['f_Hz'])} excitation lines "
+            f"({frf['n_periods']} periods; `identification.lsq.frf`) and the least-squares "
+            "model's linear part (hysteresis left out)"
+            + (f"; the structural mode the FRF shows, where the fit started: "
+               f"{fmt(located['mode_frequency_Hz'], 5)} Hz, damping ratio "
+               f"{fmt(located['mode_damping_ratio'], 3)}" if located else "") + "."))
     fit = series.get("identification/validation_fit.parquet")
     if fit is not None:
         doc.add(Figure("identification_validation", F.identification_fit(

@@ -114,6 +114,26 @@ def sensitivity(f_Hz, S_mag, T_mag, title: str) -> bytes:
     return _png(fig)
 
 
+def frf(f_Hz, G_data, G_model, title: str) -> bytes:
+    """Magnitude (dB re 1 m/V) and phase (deg) of a record's FRF at its lines (markers) and of a
+    model's (line), against frequency (Hz, logarithmic)."""
+    fig = _figure(bottom=0.17)
+    ax, ph = fig.subplots(2, 1, sharex=True)
+    f = np.asarray(f_Hz, float)
+    for G, style, label in ((np.asarray(G_data), dict(ls="", marker=".", ms=3), "record"),
+                            (np.asarray(G_model), dict(lw=1.0), "identified model")):
+        ax.semilogx(f, _db(np.abs(G)), label=label, **style)
+        ph.semilogx(f, np.degrees(np.unwrap(np.angle(G))), **style)
+    ax.set_ylabel("|G| (dB re 1 m/V)")
+    ph.set_ylabel("phase (deg)")
+    ph.set_xlabel("f (Hz)")
+    ax.set_title(title)
+    ax.legend(loc="lower left", fontsize="small")
+    for a in (ax, ph):
+        a.grid(True, which="both", alpha=0.3)
+    return _png(fig)
+
+
 def convergence(histories: dict, title: str = "Identification: convergence") -> bytes:
     """Best fit RMS (m, logarithmic) against model evaluations, one line per method.
 

@@ -22,10 +22,10 @@
  * rest with the reference at 0.
  *
  * Parameters (SI, fixed at export):
- *   kp_V_per_m = 7709412.02
- *   ti_s = 0.00093714408
- *   td_s = 0.0029451056
- *   tt_s = 0.001
+ *   kp_V_per_m = 8113777.98
+ *   ti_s = 0.00155384783
+ *   td_s = 0.00138775243
+ *   tt_s = 0.00100025706
  *   n_filter = 2
  *   ff_M_kg = 0.05
  *   ff_D_Ns_per_m = 980.832099

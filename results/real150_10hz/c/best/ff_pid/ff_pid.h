@@ -22,11 +22,11 @@
  * rest with the reference at 0.
  *
  * Parameters (SI, fixed at export):
- *   kp_V_per_m = 41403225.6
- *   ti_s = 0.00247126436
+ *   kp_V_per_m = 43834834.7
+ *   ti_s = 0.00160438922
  *   td_s = 1e-07
- *   tt_s = 0.00176771765
- *   n_filter = 9.92973005
+ *   tt_s = 0.00113469286
+ *   n_filter = 9.92855221
  *   ff_M_kg = 0.05
  *   ff_D_Ns_per_m = 980.832099
  *   ff_K_N_per_m = 100000
