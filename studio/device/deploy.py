@@ -152,7 +152,7 @@ def feedforward_table(problem, kind: str) -> np.ndarray:
         from studio.learning.ilc import applied_table
         from studio.tune.optimal_ff import optimal_feedforward
 
-        return applied_table(problem, optimal_feedforward(problem, [{}]).u_cmd_V)
+        return applied_table(problem, optimal_feedforward(problem, scenarios=[{}]).u_cmd_V)
     raise StudioError(f"unknown feedforward {kind!r}; use inverse or optimal")
 
 
