@@ -249,7 +249,13 @@ def run(args) -> int:
               f"{result.objective} case, {result.evaluations} evaluations, {result.wall_s:.1f} s)")
         for k, v in result.params.items():
             print(f"  {k:24s} {v:.6g}")
-        print(f"  nominal RMS {result.rms_m * 1e9:.2f} nm, p-p {result.pp_m * 1e9:.2f} nm; "
+        d = result.design
+        if d:
+            print(f"  designed on the design model ({d['model']}) over {d['n_scenarios']} design "
+                  "scenarios" + (f": worst RMS there {d['worst_rms_m'] * 1e9:.2f} nm"
+                                 if d.get("worst_rms_m") is not None else ""))
+        where = " on the truth" if problem.has_truth else ""
+        print(f"  nominal RMS{where} {result.rms_m * 1e9:.2f} nm, p-p {result.pp_m * 1e9:.2f} nm; "
               f"worst RMS {result.worst_rms_m * 1e9:.2f} nm; u in [{result.u_min_V:.2f}, "
               f"{result.u_max_V:.2f}] V")
     return 0
