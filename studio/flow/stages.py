@@ -130,8 +130,17 @@ def stage_record(problem, options: FlowOptions, ctx: StageContext) -> dict:
     return {"source": source, "seeds": seeds, **summary}
 
 
-def load_records(staging: Path):
-    """The training and validation records of :func:`stage_record` (identification.Record)."""
+def record_hold(record_info: dict) -> str:
+    """How the flow's record holds its input between samples: a synthetic record holds the
+    voltage the I/O chain applied over ``[t_k, t_k + Ts)`` (``"zoh"``, as the DAC does); a
+    measured one is taken as smoothly sampled (``"foh"``, :class:`~studio.identify.data.Record`'s
+    default)."""
+    return "zoh" if record_info["source"]["kind"] == "synthetic" else "foh"
+
+
+def load_records(staging: Path, hold: str = "foh"):
+    """The training and validation records of :func:`stage_record` (identification.Record),
+    their input held as ``hold`` says (:func:`record_hold`)."""
     from studio.identify.data import Record
 
     out = []
@@ -139,7 +148,7 @@ def load_records(staging: Path):
         cols = read_parquet(staging / "identification" / f"{part}.parquet")
         name = next(k for k in cols if k not in ("t_s", "x_m"))
         out.append(Record(t_s=cols["t_s"], u=cols[name], x_m=cols["x_m"], input_name=name,
-                          input_unit=name.rpartition("_")[2]))
+                          input_unit=name.rpartition("_")[2], hold=hold))
     return tuple(out)
 
 
@@ -162,7 +171,7 @@ def stage_identify_lsq(problem, options: FlowOptions, record_info: dict, staging
     swarm's box, so that both methods start from the same knowledge."""
     from studio.identify.lsq import LeastSquares
 
-    train, val = load_records(staging)
+    train, val = load_records(staging, record_hold(record_info))
     box = search_box(problem, train)
     start = options.lsq_start
     if start == "box":
@@ -170,9 +179,10 @@ def stage_identify_lsq(problem, options: FlowOptions, record_info: dict, staging
         start = {n: math.sqrt(lo * hi) if lo > 0 else 0.5 * (lo + hi) for n, (lo, hi) in box.items()}
     measured = record_info["source"]["kind"] == "measured"
     frf = record_frf(problem, train, box)
-    if frf.get("mode_start") and isinstance(start, dict):
-        # the structural mode starts where the record's FRF shows it (within the box)
-        for n, v in frf["mode_start"].items():
+    located = (frf.get("linear_start") or {}).get("params") or frf.get("mode_start")
+    if located and isinstance(start, dict):
+        # the linear part (and the mode) start where the record's FRF puts them (in the box)
+        for n, v in located.items():
             lo, hi = box[n]
             start[n] = float(min(max(v, lo), hi))
     ctx.report(0, None, "identify-lsq: fitting")
@@ -185,7 +195,8 @@ def stage_identify_lsq(problem, options: FlowOptions, record_info: dict, staging
         from studio.identify.frf import model_frf
 
         fitted = problem.with_design(res.params).design_stage()
-        G = model_frf(fitted, np.asarray(frf["f_Hz"]), Ts_s=float(train.t_s[1] - train.t_s[0]))
+        G = model_frf(fitted, np.asarray(frf["f_Hz"]), Ts_s=float(train.t_s[1] - train.t_s[0]),
+                      hold=frf["hold"])
         frf["model_G_re"], frf["model_G_im"] = G.real.tolist(), G.imag.tolist()
     return d
 
@@ -196,7 +207,7 @@ def record_frf(problem, train, box: dict) -> dict:
     shows against the design model's linear part without it (the fit's start).  A record the
     FRF cannot be taken of (no multisine, too short) gives ``{"available": False, "reason"}``."""
     from studio.errors import StudioError
-    from studio.identify.frf import frf_at_lines, locate_mode
+    from studio.identify.frf import fit_linear_frf, frf_at_lines, locate_mode
 
     try:
         frf = frf_at_lines(train)
@@ -210,6 +221,12 @@ def record_frf(problem, train, box: dict) -> dict:
     if design.mode_params and all(n in box for n in names):
         found = locate_mode(frf, design)
         out["mode_start"] = ({n: float(found[n]) for n in names} if found else None)
+        # a lightly damped stage: the time-domain fit is multimodal in its resonances, so its
+        # linear part starts from a fit to the FRF (the mode from where the FRF shows it)
+        lin = fit_linear_frf(design, frf, box, start=out["mode_start"])
+        if lin:
+            out["linear_start"] = lin
+    out["hold"] = frf.hold
     return out
 
 
@@ -218,7 +235,7 @@ def stage_identify_pso(problem, options: FlowOptions, record_info: dict, staging
     """Stage 2b: the thesis' particle swarm on the fit RMS (eq. 25) in the same box."""
     from studio.identify.swarm import SwarmFit
 
-    train, val = load_records(staging)
+    train, val = load_records(staging, record_hold(record_info))
     box = search_box(problem, train)
     measured = record_info["source"]["kind"] == "measured"
     ctx.report(0, None, f"identify-pso: {options.pso_particles} particles, at most "
@@ -475,7 +492,8 @@ def validation_fits(problem, results: dict, validation: dict) -> dict:
     ident = results["identification"]
     name = ident["record"]["validation"]["input_name"]
     rec = Record(t_s=validation["t_s"], u=validation[name], x_m=validation["x_m"],
-                 input_name=name, input_unit=name.rpartition("_")[2])
+                 input_name=name, input_unit=name.rpartition("_")[2],
+                 hold=record_hold(ident["record"]))
     cols = {"t_s": rec.t_s, name: rec.u, "x_m": rec.x_m}
     for method in ("lsq", "pso"):
         est = ident[method]

@@ -39,7 +39,7 @@ from studio.errors import DataError, StudioError
 from studio.limits import MAX_TONES
 
 __all__ = ["FRF", "frf_at_lines", "find_lines", "model_frf", "linear_state_space",
-           "locate_mode", "MIN_PEAK_RATIO"]
+           "locate_mode", "MIN_PEAK_RATIO", "fit_linear_frf", "LINEAR_NAMES"]
 
 #: a line stands this far above the voltage spectrum's median (its noise floor) ...
 LINE_FLOOR_FACTOR = 10.0
@@ -548,3 +548,64 @@ def locate_mode(frf: FRF, model_linear, min_peak: float = MIN_PEAK_RATIO) -> dic
     if fb[0] <= fr <= fb[-1] and 0 < zr < 1:
         return {"mode_frequency_Hz": fr, "mode_damping_ratio": zr}
     return start
+
+
+# -- the linear part fitted in the frequency domain ----------------------------------------------
+
+#: the linear-part parameters a frequency-domain fit can start (the actuator and the mode)
+LINEAR_NAMES = ("M_kg", "D_Ns_per_m", "K_N_per_m", "T_N_per_V", "mode_frequency_Hz",
+                "mode_damping_ratio")
+
+
+def fit_linear_frf(model, frf: FRF, bounds: dict, start: dict | None = None) -> dict:
+    """The linear part's parameters that fit a record's FRF, as a time-domain fit's start.
+
+    Minimises the squared log-ratio ``|log(G_model / G_record)|^2`` over the lines (magnitude
+    and phase alike, each line weighted by its signal-to-noise ratio ``|G| / std``, capped at
+    100 so that no single line decides), over the parameters of ``bounds`` that are the linear
+    part's (:data:`LINEAR_NAMES`), in the logarithm of each within its bounds (scipy's
+    trust-region reflective least squares).  The hysteresis is left out, as in
+    :func:`model_frf`: on a small-signal record its incremental stiffness is absorbed in ``K``.
+
+    Parameters
+    ----------
+    model : StageSpec
+        The model whose other parameters are held.
+    frf : FRF
+        The record's response (:func:`frf_at_lines`).
+    bounds : dict
+        Parameter name -> (lower, upper), SI; the positive ones of :data:`LINEAR_NAMES` are fitted.
+    start : dict, optional
+        Start values overriding the model's (a located mode, say).
+
+    Returns
+    -------
+    dict
+        ``params`` (name -> value), ``rms_log`` (RMS of the weighted log-ratio at the start and
+        at the end: ``start_rms_log``, ``rms_log``), ``success``; ``{}`` when nothing is fitted.
+    """
+    from scipy.optimize import least_squares
+
+    values = dict(model.params())
+    values.update(start or {})
+    names = [n for n in LINEAR_NAMES if n in bounds and n in values and bounds[n][0] > 0]
+    if not names:
+        return {}
+    lo = np.log([bounds[n][0] for n in names])
+    hi = np.log([bounds[n][1] for n in names])
+    z0 = np.clip(np.log([values[n] for n in names]), lo + 1e-9, hi - 1e-9)
+    G = frf.G_m_per_V
+    w = np.minimum(np.abs(G) / np.maximum(frf.std_m_per_V, 1e-300), 100.0)
+
+    def residual(z):
+        stage = model.with_params(dict(values, **dict(zip(names, np.exp(z)))))
+        r = np.log(model_frf(stage, frf.f_Hz, frf.Ts_s, frf.hold) / G)
+        return np.concatenate([w * r.real, w * r.imag])
+
+    r0 = residual(z0)
+    res = least_squares(residual, z0, bounds=(lo, hi), x_scale=1.0, max_nfev=200)
+    n = len(G)
+    return {"params": {k: float(v) for k, v in zip(names, np.exp(res.x))},
+            "start_rms_log": float(np.sqrt(np.sum(r0 ** 2) / n / np.mean(w ** 2))),
+            "rms_log": float(np.sqrt(np.sum(res.fun ** 2) / n / np.mean(w ** 2))),
+            "success": bool(res.success)}

@@ -224,5 +224,6 @@ def synthetic_record(problem, duration_s: float | None = None, seed: int | None 
         io = dataclasses.replace(io, noise_rms_m=float(noise_rms_m))
     sim = simulate(problem, OpenLoopVoltage(control_context(problem, io)), io=io, r_ctrl=u_cmd,
                    t_s=t, seed=seed)
-    return SyntheticRecord(Record(t_s=t, u=sim.u_V[0], x_m=sim.y_m[0]), u_cmd, sim.x_m[0], spec,
-                           seed, chain, io.noise_rms_m)
+    # the applied voltage is held over [t_k, t_k + Ts) (the DAC): a zero-order-hold record
+    return SyntheticRecord(Record(t_s=t, u=sim.u_V[0], x_m=sim.y_m[0], hold="zoh"), u_cmd,
+                           sim.x_m[0], spec, seed, chain, io.noise_rms_m)
