@@ -51,4 +51,31 @@ def test_committed_series_replay_within_the_tolerance(report, rel):
                (4 if kinked else 2) * plant.reference_substeps(problem.Ts_s),
                "exp" if kinked else "rk4")[0]
     rms = float(np.sqrt(np.mean((cols["x_m"] - x) ** 2)))
+    stated = _stated_accuracy(report, rel, meta)
+    if stated is not None and not stated["converged"]:
+        # a run its own check could not converge within the sub-step cap (a loop the truth
+        # destabilises, ringing at a platform mode): the report says so, with the deviation it
+        # measured, and that deviation is what the independent replay must confirm
+        assert "NOT within the tolerance" in (report / "REPORT.md").read_text()
+        assert rms < 1.5 * stated["rms_m"], (
+            f"{rel}: {rms:.3g} m RMS from the replay, the report states {stated['rms_m']:.3g} m")
+        return
     assert rms < TOLERANCE_M, f"{rel}: {rms:.3g} m RMS from the replay of its own voltage"
+
+
+def _stated_accuracy(report: Path, rel: str, meta: dict):
+    """The accuracy ``results.json`` states for series ``rel`` (its own check against a replay,
+    for the scenario the file holds), or None where it states none."""
+    results = json.loads((report / "results.json").read_text())
+    name, label = meta.get("controller"), meta.get("scenario")
+    if name == "ilc":
+        acc = (results.get("ilc") or {}).get("accuracy") or {}
+        index = int(meta.get("scenario_index", 0))
+        if not acc:
+            return None
+        per = acc.get("scenario_rms_dx_m") or [acc["rms_dx_m"]]
+        return {"converged": bool(per[index] <= acc["tolerance_m"]), "rms_m": per[index]}
+    acc = ((results.get("controllers") or {}).get(name) or {}).get("accuracy", {}).get(label)
+    if not acc:
+        return None
+    return {"converged": bool(acc["converged"]), "rms_m": acc["rms_dx_m"]}

@@ -143,5 +143,6 @@ def stage_learn_ilc(problem, options: FlowOptions, base_tuned: dict | None,
                                "metrics": metrics_of(index)},
             "u_max_V": float(np.max(last.u_V)), "u_min_V": float(np.min(last.u_V)),
             "design": design, "seeds": list(res.seeds), "scenarios": scenarios,
+            "accuracy": dict(last.accuracy),
             "timeseries": dict(SERIES), "tables": TABLES_FILE, "table_file": TABLE_FILE,
             "wall_s": res.wall_s}

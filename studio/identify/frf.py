@@ -1,5 +1,9 @@
 """The frequency response of a record at its excitation's lines, and the structural mode it shows.
 
+This module is long because its three parts (the estimate at the lines, the model's response
+from the plant's own equations, the mode and the linear part fitted to the estimate) share one
+sampling convention, which splitting them would write three times.
+
 A multisine (:func:`studio.signals.multisine`) puts the record's power on a few lines; there the
 frequency response function (FRF) ``G = X / U`` of the record is measured, elsewhere the record
 holds noise and distortion only.  :func:`frf_at_lines` estimates ``G`` at the lines (found in the

@@ -66,6 +66,16 @@ def learning_section(doc, results, series):
                      for i in range(len(rms[0])))
         doc.add(Table(("scenario", "trial 0 RMS (nm)", f"trial {n} RMS (nm)", "contraction"),
                       rows, align=("l", "r", "r", "r")))
+    acc = ilc.get("accuracy") or {}
+    if acc:
+        per = acc.get("scenario_rms_dx_m") or [acc["rms_dx_m"]]
+        off = [str(i) for i, v in enumerate(per) if v > acc["tolerance_m"]]
+        doc.add(Paragraph(
+            f"Simulation accuracy of the last trial: x deviates at most {_nm(max(per))} nm RMS "
+            f"from {acc['reference']} at {acc['reference_substeps']} sub-steps "
+            f"({acc['substeps']} sub-step(s) per period; tolerance {_nm(acc['tolerance_m'])} nm)"
+            + (f", NOT within the tolerance in scenario(s) {', '.join(off)}" if off else "")
+            + "."))
     guard = ilc.get("guard") or {}
     if guard.get("events"):
         doc.add(Paragraph(

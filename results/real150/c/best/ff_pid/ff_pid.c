@@ -266,9 +266,9 @@ static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw,
 
 /* Controller parameters: the CasADi input "p", in its order. */
 static const float ff_pid_p[13] = {
-    8.113778e+06f, 0.0015538478f, 0.0013877525f, 0.0010002571f,
-    2.0f, 0.05f, 980.8321f, 100000.0f,
-    0.0124664605f, 626077.3f, 2.637201e+11f, 1.0108778e+10f,
+    7.9841325e+06f, 0.0015304347f, 0.0014192387f, 0.0010002522f,
+    2.0f, 0.05f, 969.6501f, 100000.0f,
+    0.012466462f, 626899.2f, 2.638112e+11f, 1.0126042e+10f,
     0.0f
 };
 

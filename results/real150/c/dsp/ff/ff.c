@@ -224,8 +224,8 @@ static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw,
 
 /* Controller parameters: the CasADi input "p", in its order. */
 static const float ff_p[8] = {
-    0.05f, 980.8321f, 100000.0f, 0.0124664605f,
-    626077.3f, 2.637201e+11f, 1.0108778e+10f, 0.0f
+    0.05f, 969.6501f, 100000.0f, 0.012466462f,
+    626899.2f, 2.638112e+11f, 1.0126042e+10f, 0.0f
 };
 
 /* Initial controller state. */

@@ -266,9 +266,9 @@ static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw,
 
 /* Controller parameters: the CasADi input "p", in its order. */
 static const float ff_pid_p[13] = {
-    4.3834836e+07f, 0.0016043892f, 1e-07f, 0.0011346928f,
-    9.928553f, 0.05f, 980.8321f, 100000.0f,
-    0.0124664605f, 626077.3f, 2.637201e+11f, 1.0108778e+10f,
+    4.5012956e+07f, 0.0017702915f, 1e-07f, 0.0013318035f,
+    9.979117f, 0.05f, 969.6501f, 100000.0f,
+    0.012466462f, 626899.2f, 2.638112e+11f, 1.0126042e+10f,
     0.0f
 };
 

@@ -22,18 +22,18 @@
  * rest with the reference at 0.
  *
  * Parameters (SI, fixed at export):
- *   kp_V_per_m = 43834834.7
- *   ti_s = 0.00160438922
+ *   kp_V_per_m = 45012955
+ *   ti_s = 0.00177029154
  *   td_s = 1e-07
- *   tt_s = 0.00113469286
- *   n_filter = 9.92855221
+ *   tt_s = 0.00133180355
+ *   n_filter = 9.97911761
  *   ff_M_kg = 0.05
- *   ff_D_Ns_per_m = 980.832099
+ *   ff_D_Ns_per_m = 969.650091
  *   ff_K_N_per_m = 100000
- *   ff_T_N_per_V = 0.0124664602
- *   ff_a1_per_m = 626077.317
- *   ff_a2_per_m2 = 2.63720101e+11
- *   ff_b1_N_per_m = 1.01087786e+10
+ *   ff_T_N_per_V = 0.012466462
+ *   ff_a1_per_m = 626899.176
+ *   ff_a2_per_m2 = 2.63811207e+11
+ *   ff_b1_N_per_m = 1.0126042e+10
  *   ff_b0_N = 0
  *
  * Use: declare one ff_pid_state per controller instance (static or on the caller's stack),

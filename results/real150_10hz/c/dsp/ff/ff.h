@@ -23,12 +23,12 @@
  *
  * Parameters (SI, fixed at export):
  *   M_kg = 0.05
- *   D_Ns_per_m = 980.832099
+ *   D_Ns_per_m = 969.650091
  *   K_N_per_m = 100000
- *   T_N_per_V = 0.0124664602
- *   a1_per_m = 626077.317
- *   a2_per_m2 = 2.63720101e+11
- *   b1_N_per_m = 1.01087786e+10
+ *   T_N_per_V = 0.012466462
+ *   a1_per_m = 626899.176
+ *   a2_per_m2 = 2.63811207e+11
+ *   b1_N_per_m = 1.0126042e+10
  *   b0_N = 0
  *
  * Use: declare one ff_state per controller instance (static or on the caller's stack),

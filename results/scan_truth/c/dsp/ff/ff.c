@@ -224,7 +224,7 @@ static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw,
 
 /* Controller parameters: the CasADi input "p", in its order. */
 static const float ff_p[8] = {
-    0.02446f, 125.722694f, 5.7e+07f, 10.67775f,
+    0.02446f, 170.80449f, 6.373862e+07f, 11.879455f,
     560000.0f, 1.6e+11f, 1.04e+13f, 0.0f
 };
 

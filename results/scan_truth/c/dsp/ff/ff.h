@@ -23,9 +23,9 @@
  *
  * Parameters (SI, fixed at export):
  *   M_kg = 0.02446
- *   D_Ns_per_m = 125.722693
- *   K_N_per_m = 57000000
- *   T_N_per_V = 10.6777497
+ *   D_Ns_per_m = 170.804493
+ *   K_N_per_m = 63738618.4
+ *   T_N_per_V = 11.8794545
  *   a1_per_m = 560000
  *   a2_per_m2 = 1.6e+11
  *   b1_N_per_m = 1.04e+13

@@ -1,17 +1,17 @@
-/* dsk6713_main.c -- TMS320C6713 DSK skeleton running the ff controller.
+/* dsk6713_main.c -- TMS320C6713 DSK skeleton running the imc2dof controller.
  *
  * NOT COMPILED BY piezo-studio: it needs TI Code Composer Studio with the C6000 code generation
  * tools, the DSK6713 board support library (dsk6713bsl.lib) and the Chip Support Library
- * (csl6713.lib, build with -dCHIP_6713), none of which exist on the build host.  Only ff.c
- * and ff.h are checked here (C89, strict warnings, sanitizers, a Cortex-M4 single-precision
+ * (csl6713.lib, build with -dCHIP_6713), none of which exist on the build host.  Only imc2dof.c
+ * and imc2dof.h are checked here (C89, strict warnings, sanitizers, a Cortex-M4 single-precision
  * cross build); this file is the starting point for the CCS project and must be completed where
  * marked TODO.
  *
- * Structure: timer 0 interrupts at FF_SAMPLE_RATE_HZ; its ISR reads the position, computes
+ * Structure: timer 0 interrupts at IMC2DOF_SAMPLE_RATE_HZ; its ISR reads the position, computes
  * one controller step and writes the voltage, so the loop has one sample of computation delay
  * (the output computed at t_k is applied from t_k + Ts).  main() only initialises and idles.
  *
- * Project setup in CCS: add ff.c and this file, link dsk6713bsl.lib, csl6713.lib and
+ * Project setup in CCS: add imc2dof.c and this file, link dsk6713bsl.lib, csl6713.lib and
  * rts6700.lib, and map timer0_isr to INT14 in the vector table (vectors.asm:
  * "INT14: b _timer0_isr").
  */
@@ -20,16 +20,16 @@
 #include <csl_timer.h>
 #include "dsk6713.h"
 #include "dsk6713_aic23.h"
-#include "ff.h"
+#include "imc2dof.h"
 
 /* Control rate in Hz: 1/Ts of the design (Ts = 4e-05 s). */
-#ifndef FF_SAMPLE_RATE_HZ
-#define FF_SAMPLE_RATE_HZ 25000UL
+#ifndef IMC2DOF_SAMPLE_RATE_HZ
+#define IMC2DOF_SAMPLE_RATE_HZ 25000UL
 #endif
 
 /* Timer 0 counts at CPU clock / 4 = 225 MHz / 4 on the DSK6713. */
 #define TIMER_CLOCK_HZ 56250000UL
-#define TIMER_PERIOD (TIMER_CLOCK_HZ / (unsigned long) FF_SAMPLE_RATE_HZ)
+#define TIMER_PERIOD (TIMER_CLOCK_HZ / (unsigned long) IMC2DOF_SAMPLE_RATE_HZ)
 
 /* Scaling between converter units and SI units.  TODO: set from the hardware.
  * Example from the thesis set-up: 16-bit ADC over the sensor's 0-10 V monitor range spanning the
@@ -38,7 +38,7 @@
 #define AMPLIFIER_GAIN 10.0
 #define DAC_COUNTS_PER_V (float)(65536.0 / 20.0 / AMPLIFIER_GAIN)
 
-static ff_state controller;
+static imc2dof_state controller;
 static TIMER_Handle timer0;
 static volatile unsigned long n_ticks = 0;
 
@@ -91,7 +91,7 @@ interrupt void timer0_isr(void)
 
     y_m = read_position_m();
     r_m = reference_m(n_ticks);
-    u_V = ff_step(&controller, r_m, y_m);
+    u_V = imc2dof_step(&controller, r_m, y_m);
     write_voltage(u_V);
     ++n_ticks;
 }
@@ -102,7 +102,7 @@ void main(void)
 
     CSL_init();
     DSK6713_init();
-    ff_init(&controller);
+    imc2dof_init(&controller);
     codec = 0; /* TODO: open the codec or the converter card here (see above). */
     write_voltage(controller.u_hold_V);
 

@@ -1,4 +1,4 @@
-/* main.c -- host harness for the ff controller.
+/* main.c -- host harness for the imc2dof controller.
  *
  * Reads lines "r y" (reference and measured position in m) from stdin and writes one line "u"
  * (actuator voltage in V) per input line to stdout; blank lines are skipped.  "nan" and "inf"
@@ -7,15 +7,15 @@
  */
 #include <stdio.h>
 #include <stdlib.h>
-#include "ff.h"
+#include "imc2dof.h"
 
 int main(void)
 {
     char line[512];
-    ff_state s;
+    imc2dof_state s;
     unsigned long n_line = 0;
 
-    ff_init(&s);
+    imc2dof_init(&s);
     while (fgets(line, (int) sizeof line, stdin) != NULL) {
         char *pos = line;
         char *end = line;
@@ -34,7 +34,7 @@ int main(void)
             fprintf(stderr, "main: line %lu: expected two numbers 'r y'\n", n_line);
             return 1;
         }
-        u = ff_step(&s, (float) r, (float) y);
+        u = imc2dof_step(&s, (float) r, (float) y);
         /* 9 significant digits read back exactly in float. */
         printf("%.9g\n", (double) u);
     }
