@@ -1,9 +1,14 @@
 """Problem files: declarative TOML describing a stage, its I/O chain, a reference and a study.
 
 A problem file has the sections ``[plant]``, ``[hysteresis]``, ``[reference]``, ``[control]``,
-``[actuator]``, ``[sensor]``, ``[variation]`` and optionally ``[simulation]`` and
-``[identification]`` (see README.md for every key).  :func:`load_problem` validates everything and
-raises :class:`studio.errors.ProblemError` with one line naming the file and the key.
+``[actuator]``, ``[sensor]``, ``[variation]`` and optionally ``[creep]``, ``[mode]``, ``[truth]``,
+``[design_variation]``, ``[simulation]``, ``[identification]``, ``[flow]`` and ``[device]`` (see
+README.md for every key).  :func:`load_problem` validates everything and raises
+:class:`studio.errors.ProblemError` with one line naming the file and the key.
+
+The design model (``[plant]``, ``[hysteresis]``, ``[creep]``, ``[mode]``) is what every design
+step sees, under the design-side uncertainty (:meth:`Problem.design_view`); the truth
+(``[truth]``, varied by ``[variation]``) produces records, trials and the reported metrics.
 """
 
 from __future__ import annotations
