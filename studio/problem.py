@@ -226,11 +226,6 @@ class Problem:
         return dataclasses.replace(self, truth=None, variation=self.design_variation_spec(),
                                    design_variation=None)
 
-    @property
-    def is_design_view(self) -> bool:
-        """Whether this problem's loop runs on its design model (no distinct truth)."""
-        return not self.has_truth
-
     def with_design(self, values: dict) -> "Problem":
         """This problem with the design model's parameter values replaced (an identified
         model, say); the truth stays the stage it was."""

@@ -181,9 +181,9 @@ class TuningObjective:
     def _setup(self):
         p = self.problem
         io = IOChain.from_problem(p)
-        # the problem's loop plant: a design passes its design view (Problem.design_view), so
-        # the objective runs on the design model and its uncertainty, never on [truth]
-        plant = p.truth_plant()
+        # a design objective: the loop runs on the design model (the scenarios are the design
+        # view's, Problem.design_view), never on [truth]
+        plant = p.plant()
         self.loop = ClosedLoop(plant, self.controller, io, p.Ts_s,
                                substeps=p.simulation.substeps or None, quantize=self.quantize,
                                integrator=p.simulation.integrator)
